@@ -1,0 +1,12 @@
+//! What actors and the learner both execute.
+//!
+//! # Layout
+//! - [`minigrid`]: the seed-exact MiniGrid engine and the meta-RL task
+//!   wrapper (no tch, no IO).
+//! - [`torch_smoke`]: a minimal libtorch check that proves the link works.
+//!
+//! Architecture Invariant: `common` depends on no other crate of this
+//! workspace; `actor` and `learner` depend on it, never on each other.
+
+pub mod minigrid;
+pub mod torch_smoke;

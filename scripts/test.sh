@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# The project's test command: sets up what is missing (idempotent), then runs
+# formatting and lint checks, every Rust test of the workspace, and a parity
+# check of the MiniGrid engine against the Python reference on seeds that the
+# committed fixtures never used.
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+cd "$BIMRL_ROOT"
+
+bash scripts/setup.sh
+
+echo "[test] cargo fmt --check"
+cargo fmt --all -- --check
+echo "[test] cargo clippy (warnings are errors)"
+cargo clippy --workspace --all-targets --quiet -- -D warnings
+echo "[test] cargo test"
+cargo test --workspace
+echo "[test] MiniGrid parity on unseen seeds against the Python reference"
+bash scripts/check-minigrid-parity.sh --seeds 1000-1005 --steps 120
+echo "[test] all checks passed"
