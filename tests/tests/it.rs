@@ -2,6 +2,7 @@
 //! is expensive, so cross-crate tests share it).
 //!
 //! - `cli`: the thin binaries' command lines.
+//! - `tidy`: repository-wide style rules that a compiler does not check.
 
 mod cli {
     use clap::Parser;
@@ -36,5 +37,65 @@ mod cli {
             msg.contains("MiniGrid-Bogus-v0") && msg.contains("MiniGrid-MultiRoom-N4-S5-v1"),
             "{msg}"
         );
+    }
+}
+
+mod tidy {
+    use std::path::{Path, PathBuf};
+
+    fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+        for entry in std::fs::read_dir(dir).expect("readable dir") {
+            let path = entry.expect("dir entry").path();
+            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            if path.is_dir() {
+                if !matches!(name, "target" | "fixtures" | ".git") && !name.starts_with(".venv") {
+                    rust_files(&path, out);
+                }
+            } else if name.ends_with(".rs") {
+                out.push(path);
+            }
+        }
+    }
+
+    /// Every Rust file opens with a `//!` comment saying why it exists.
+    #[test]
+    fn every_rust_file_has_a_module_doc() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .parent()
+            .expect("workspace root");
+        let mut files = Vec::new();
+        for krate in ["common", "actor", "learner", "tests"] {
+            rust_files(&root.join(krate), &mut files);
+        }
+        assert!(files.len() > 20, "found only {} files", files.len());
+        // Files pulled in with include! are fragments, not modules.
+        let missing: Vec<_> = files
+            .iter()
+            .filter(|f| !f.ends_with("build_rpath.rs"))
+            .filter(|f| {
+                let text = std::fs::read_to_string(f).expect("utf-8 source");
+                !text.trim_start().starts_with("//!")
+            })
+            .collect();
+        assert!(
+            missing.is_empty(),
+            "files without a //! module doc: {missing:?}"
+        );
+    }
+
+    /// The engine stays free of tch, tonic and IO (ARCHITECTURE.md).
+    #[test]
+    fn minigrid_engine_imports_no_tch_or_tonic() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .parent()
+            .expect("workspace root");
+        let mut files = Vec::new();
+        rust_files(&root.join("common/src/minigrid"), &mut files);
+        for f in files {
+            let text = std::fs::read_to_string(&f).expect("utf-8 source");
+            for banned in ["tch::", "tonic::", "std::fs", "std::net"] {
+                assert!(!text.contains(banned), "{} uses {banned}", f.display());
+            }
+        }
     }
 }
