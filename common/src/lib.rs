@@ -9,4 +9,5 @@
 //! workspace; `actor` and `learner` depend on it, never on each other.
 
 pub mod minigrid;
+pub mod model;
 pub mod torch_smoke;

@@ -1,0 +1,237 @@
+//! Training-only heads: the state, reward and action (inverse dynamics)
+//! decoders of the ELBO with their n-step GRU extension, and the level-2
+//! n-step value decoder (bimrl-spec.md §1 "Decoders", §2). They live in their
+//! own VarStore: actors never receive them.
+//!
+//! Each decoder takes a batch of `P` (latent, time) pairs and predicts
+//! `1 + n_step` horizons: a one-step head from an MLP over the latent and the
+//! embedded inputs, then a GRU started from that MLP's features and fed the
+//! following embedded inputs, with one output head per extra horizon.
+
+use tch::nn::{self, Module};
+use tch::{Kind, Tensor};
+
+use super::config::{DecoderConfig, ModelConfig, NUM_ACTIONS, OBS_DIM};
+use super::layers::{linear, GruCell};
+
+/// The shared body: embedded inputs → MLP, optional n-step GRU.
+#[derive(Debug)]
+struct Body {
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+    head: nn::Linear,
+    n_step: Option<NStep>,
+}
+
+#[derive(Debug)]
+struct NStep {
+    init1: nn::Linear,
+    init2: nn::Linear,
+    gru: GruCell,
+    heads: Vec<nn::Linear>,
+}
+
+impl Body {
+    fn new(path: nn::Path, inputs: i64, cfg: &DecoderConfig, step_inputs: i64, out: i64) -> Body {
+        let hid = cfg.hidden;
+        let n_step = (cfg.n_step > 0).then(|| NStep {
+            init1: linear(&path / "nstep_init1", hid, hid, 1.0),
+            init2: linear(&path / "nstep_init2", hid, cfg.n_step_hidden, 1.0),
+            gru: GruCell::new(&path / "nstep_gru", step_inputs, cfg.n_step_hidden),
+            heads: (0..cfg.n_step)
+                .map(|i| {
+                    linear(
+                        &path / format!("nstep_head{i}"),
+                        cfg.n_step_hidden,
+                        out,
+                        1.0,
+                    )
+                })
+                .collect(),
+        });
+        Body {
+            fc1: linear(&path / "fc1", inputs, hid, 1.0),
+            fc2: linear(&path / "fc2", hid, hid, 1.0),
+            head: linear(&path / "head", hid, out, 1.0),
+            n_step,
+        }
+    }
+
+    /// `x [P, in]`, `steps [n][P, step_in]` → `[P, 1 + n, out]`.
+    fn forward(&self, x: &Tensor, steps: &[Tensor]) -> Tensor {
+        let feat = self.fc2.forward(&self.fc1.forward(x).relu()).relu();
+        let mut outs = vec![self.head.forward(&feat)];
+        if let Some(ns) = &self.n_step {
+            let mut h = ns.init2.forward(&ns.init1.forward(&feat).relu());
+            for (head, input) in ns.heads.iter().zip(steps) {
+                h = ns.gru.step(&ns.gru.input_gates(input), &h);
+                outs.push(head.forward(&h));
+            }
+        }
+        Tensor::stack(&outs, 1)
+    }
+
+    fn horizons(&self) -> usize {
+        1 + self.n_step.as_ref().map_or(0, |n| n.heads.len())
+    }
+}
+
+/// All training-only heads of a model config.
+#[derive(Debug)]
+pub struct Decoders {
+    state_embed: nn::Linear,
+    action_embed: nn::Linear,
+    state: Option<Body>,
+    reward: Option<Body>,
+    action: Option<Body>,
+    value: Option<(nn::Linear, nn::Linear, Body)>,
+    n_step: i64,
+}
+
+impl Decoders {
+    /// `None` when the config has no decoders (RL²).
+    pub fn new(path: nn::Path, cfg: &ModelConfig) -> Option<Decoders> {
+        let d = cfg.decoders.as_ref()?;
+        let latent = Self::latent_size(cfg);
+        let (se, ae) = (d.state_embed, d.action_embed);
+        let value = cfg.brim.as_ref().filter(|b| b.value_predictor).map(|b| {
+            let p = &path / "value";
+            (
+                linear(&p / "state_embed", OBS_DIM, se, 1.0),
+                linear(&p / "action_embed", 1, ae, 1.0),
+                Body::new(&p / "body", b.value_predictor_out + se + ae, d, ae, 1),
+            )
+        });
+        Some(Decoders {
+            state_embed: linear(&path / "state_embed", OBS_DIM, se, 1.0),
+            action_embed: linear(&path / "action_embed", 1, ae, 1.0),
+            state: d
+                .state
+                .then(|| Body::new(&path / "state", latent + se + ae, d, ae, OBS_DIM)),
+            reward: d
+                .reward
+                .then(|| Body::new(&path / "reward", latent + se + ae, d, se + ae, 1)),
+            action: d
+                .action
+                .then(|| Body::new(&path / "action", latent + 2 * se, d, se, NUM_ACTIONS)),
+            value,
+            n_step: d.n_step,
+        })
+    }
+
+    /// The decoder latent: z ‖ o1 when the world model is on, else z.
+    pub fn latent_size(cfg: &ModelConfig) -> i64 {
+        cfg.encoder.latent
+            + cfg
+                .brim
+                .as_ref()
+                .filter(|b| b.world_model)
+                .map_or(0, |b| b.world_model_out)
+    }
+
+    /// Extra horizons predicted (0 = one-step).
+    pub fn n_step(&self) -> i64 {
+        self.n_step
+    }
+
+    fn emb_s(&self, s: &Tensor) -> Tensor {
+        self.state_embed.forward(s).relu()
+    }
+
+    fn emb_a(&self, a: &Tensor) -> Tensor {
+        self.action_embed
+            .forward(&a.to_kind(Kind::Float).unsqueeze(-1))
+            .relu()
+    }
+
+    /// Predicted next states `[P, 1 + n, 148]` from the latent `[P, d]`,
+    /// `s_j [P, 148]` and actions `a_j.. [P, 1 + n]` (int64).
+    pub fn predict_states(
+        &self,
+        latent: &Tensor,
+        s_j: &Tensor,
+        actions: &Tensor,
+    ) -> Option<Tensor> {
+        let body = self.state.as_ref()?;
+        let x = Tensor::cat(
+            &[
+                latent.shallow_clone(),
+                self.emb_s(s_j),
+                self.emb_a(&actions.select(1, 0)),
+            ],
+            1,
+        );
+        let steps: Vec<Tensor> = (1..body.horizons() as i64)
+            .map(|i| self.emb_a(&actions.select(1, i)))
+            .collect();
+        Some(body.forward(&x, &steps))
+    }
+
+    /// Success logits `[P, 1 + n]` of r_{j+1}.. from the latent, the next
+    /// states `s_{j+1}.. [P, 1 + n, 148]` and actions `a_j.. [P, 1 + n]`.
+    pub fn predict_rewards(
+        &self,
+        latent: &Tensor,
+        next_states: &Tensor,
+        actions: &Tensor,
+    ) -> Option<Tensor> {
+        let body = self.reward.as_ref()?;
+        let x = Tensor::cat(
+            &[
+                latent.shallow_clone(),
+                self.emb_s(&next_states.select(1, 0)),
+                self.emb_a(&actions.select(1, 0)),
+            ],
+            1,
+        );
+        let steps: Vec<Tensor> = (1..body.horizons() as i64)
+            .map(|i| {
+                Tensor::cat(
+                    &[
+                        self.emb_s(&next_states.select(1, i)),
+                        self.emb_a(&actions.select(1, i)),
+                    ],
+                    1,
+                )
+            })
+            .collect();
+        Some(body.forward(&x, &steps).squeeze_dim(2))
+    }
+
+    /// Action logits `[P, 1 + n, 7]` of a_j.. from the latent and the states
+    /// `s_j, s_{j+1}, … [P, 2 + n, 148]` (inverse dynamics).
+    pub fn predict_actions(&self, latent: &Tensor, states: &Tensor) -> Option<Tensor> {
+        let body = self.action.as_ref()?;
+        let x = Tensor::cat(
+            &[
+                latent.shallow_clone(),
+                self.emb_s(&states.select(1, 0)),
+                self.emb_s(&states.select(1, 1)),
+            ],
+            1,
+        );
+        let steps: Vec<Tensor> = (1..body.horizons() as i64)
+            .map(|i| self.emb_s(&states.select(1, i + 1)))
+            .collect();
+        Some(body.forward(&x, &steps))
+    }
+
+    /// Level-2 value predictions `[P, 1 + n]` of G(s_{j+1}).. from o2 `[P, 16]`,
+    /// `s_j` and actions `a_j.. [P, 1 + n]`.
+    pub fn predict_values(&self, o2: &Tensor, s_j: &Tensor, actions: &Tensor) -> Option<Tensor> {
+        let (se, ae, body) = self.value.as_ref()?;
+        let emb_a = |a: &Tensor| ae.forward(&a.to_kind(Kind::Float).unsqueeze(-1)).relu();
+        let x = Tensor::cat(
+            &[
+                o2.shallow_clone(),
+                se.forward(s_j).relu(),
+                emb_a(&actions.select(1, 0)),
+            ],
+            1,
+        );
+        let steps: Vec<Tensor> = (1..body.horizons() as i64)
+            .map(|i| emb_a(&actions.select(1, i)))
+            .collect();
+        Some(body.forward(&x, &steps).squeeze_dim(2))
+    }
+}

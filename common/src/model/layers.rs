@@ -1,0 +1,273 @@
+//! Small building blocks shared by the model's modules: the conv state
+//! embedding, per-unit ("group") linear maps and GRUs that run all BRIM units
+//! in one batched matmul, linear stacks, and a GRU cell whose input half can
+//! be computed for a whole sequence at once.
+//!
+//! Op count, not FLOPs, sets the speed of this model on a CPU (every libtorch
+//! call costs microseconds whatever its size), so every block here is written
+//! to take as few calls per step as possible.
+
+use tch::nn::{self, Init, Module};
+use tch::{Kind, Tensor};
+
+use super::config::OBS_DIM;
+
+/// Orthogonal weights, zero bias: the reference's initialisation.
+pub fn linear(path: nn::Path, inputs: i64, outputs: i64, gain: f64) -> nn::Linear {
+    nn::linear(
+        path,
+        inputs,
+        outputs,
+        nn::LinearConfig {
+            ws_init: Init::Orthogonal { gain },
+            bs_init: Some(Init::Const(0.0)),
+            bias: true,
+        },
+    )
+}
+
+/// A linear map without bias.
+pub fn linear_no_bias(path: nn::Path, inputs: i64, outputs: i64) -> nn::Linear {
+    nn::linear(
+        path,
+        inputs,
+        outputs,
+        nn::LinearConfig {
+            ws_init: Init::Orthogonal { gain: 1.0 },
+            bs_init: None,
+            bias: false,
+        },
+    )
+}
+
+/// A chain of linear maps without nonlinearities (the memory's key, value and
+/// query stacks), optionally ending in ReLU.
+#[derive(Debug)]
+pub struct LinearStack {
+    layers: Vec<nn::Linear>,
+    final_relu: bool,
+}
+
+impl LinearStack {
+    /// `dims = [in, hidden…, out]`.
+    pub fn new(path: nn::Path, dims: &[i64], final_relu: bool) -> LinearStack {
+        let layers = dims
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| linear(&path / format!("l{i}"), w[0], w[1], 1.0))
+            .collect();
+        LinearStack { layers, final_relu }
+    }
+
+    /// Applies the stack.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let mut out = self.layers[0].forward(x);
+        for layer in &self.layers[1..] {
+            out = layer.forward(&out);
+        }
+        if self.final_relu {
+            out.relu()
+        } else {
+            out
+        }
+    }
+}
+
+/// `SimpleVision(d)`: Conv2d(3→8, k5) → ReLU → Linear(72→64) → ReLU →
+/// Linear(64→d−1), then the done flag appended (the reference appended
+/// obs[146] by mistake; bimrl-spec.md D9).
+#[derive(Debug)]
+pub struct SimpleVision {
+    conv: nn::Conv2D,
+    fc1: nn::Linear,
+    fc2: nn::Linear,
+}
+
+impl SimpleVision {
+    /// A vision block producing `out` features (including the done flag).
+    pub fn new(path: nn::Path, out: i64) -> SimpleVision {
+        let conv_cfg = nn::ConvConfig::default();
+        SimpleVision {
+            conv: nn::conv2d(&path / "conv", 3, 8, 5, conv_cfg),
+            fc1: linear(&path / "fc1", 72, 64, 1.0),
+            fc2: linear(&path / "fc2", 64, out - 1, 1.0),
+        }
+    }
+
+    /// `obs`: `[N, 148]` (147 codes `[vx][vy][c]` + done flag) → `[N, out]`.
+    pub fn forward(&self, obs: &Tensor) -> Tensor {
+        let n = obs.size()[0];
+        // [N, 7, 7, 3] in [vx][vy][c] order → channels first.
+        let img = obs
+            .narrow(1, 0, OBS_DIM - 1)
+            .reshape([n, 7, 7, 3])
+            .permute([0, 3, 1, 2]);
+        let feat = self.conv.forward(&img).relu().reshape([n, 72]);
+        let feat = self.fc2.forward(&self.fc1.forward(&feat).relu());
+        Tensor::cat(&[feat, obs.narrow(1, OBS_DIM - 1, 1)], 1)
+    }
+}
+
+/// One linear map per unit, applied to all units in one batched matmul.
+/// Input `[U, N, in]` → `[U, N, out]`.
+#[derive(Debug)]
+pub struct GroupLinear {
+    weight: Tensor,
+}
+
+impl GroupLinear {
+    /// Weights `0.01·N(0, 1)` like the reference's group layers.
+    pub fn new(path: nn::Path, units: i64, inputs: i64, outputs: i64) -> GroupLinear {
+        GroupLinear {
+            weight: path.var(
+                "w",
+                &[units, inputs, outputs],
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.01,
+                },
+            ),
+        }
+    }
+
+    /// `x`: `[U, N, in]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        x.bmm(&self.weight)
+    }
+}
+
+/// A GRU cell whose input-to-hidden product can be computed ahead for every
+/// step of a sequence (`input_gates`), leaving two calls per step for the
+/// recurrent half.
+#[derive(Debug)]
+pub struct GruCell {
+    w_ih: nn::Linear,
+    w_hh: nn::Linear,
+    hidden: i64,
+}
+
+impl GruCell {
+    /// A GRU cell `inputs → hidden` with standard initialisation.
+    pub fn new(path: nn::Path, inputs: i64, hidden: i64) -> GruCell {
+        GruCell {
+            w_ih: linear(&path / "ih", inputs, 3 * hidden, 1.0),
+            w_hh: linear(&path / "hh", hidden, 3 * hidden, 1.0),
+            hidden,
+        }
+    }
+
+    /// Hidden size.
+    pub fn hidden(&self) -> i64 {
+        self.hidden
+    }
+
+    /// `x`: `[..., in]` → `[..., 3H]`.
+    pub fn input_gates(&self, x: &Tensor) -> Tensor {
+        self.w_ih.forward(x)
+    }
+
+    /// One step from precomputed input gates `gi` `[N, 3H]` and `h` `[N, H]`.
+    pub fn step(&self, gi: &Tensor, h: &Tensor) -> Tensor {
+        gru_update(gi, &self.w_hh.forward(h), h, self.hidden)
+    }
+}
+
+/// The GRU update from input gates and hidden gates (PyTorch's gate order r, z, n).
+pub fn gru_update(gi: &Tensor, gh: &Tensor, h: &Tensor, hidden: i64) -> Tensor {
+    let last = gi.dim() as i64 - 1;
+    let rz = (gi.narrow(last, 0, 2 * hidden) + gh.narrow(last, 0, 2 * hidden)).sigmoid();
+    let r = rz.narrow(last, 0, hidden);
+    let z = rz.narrow(last, hidden, hidden);
+    let n = (gi.narrow(last, 2 * hidden, hidden) + r * gh.narrow(last, 2 * hidden, hidden)).tanh();
+    // (1 − z)·n + z·h  ==  n + z·(h − n)
+    &n + z * (h - &n)
+}
+
+/// One GRU per unit, all units in one batched matmul. States `[U, N, H]`.
+#[derive(Debug)]
+pub struct GroupGru {
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
+    hidden: i64,
+}
+
+impl GroupGru {
+    /// `units` GRUs `inputs → hidden`, PyTorch's uniform(±1/√H) initialisation
+    /// (the reference's all-ones init is a bug; bimrl-spec.md D9).
+    pub fn new(path: nn::Path, units: i64, inputs: i64, hidden: i64) -> GroupGru {
+        let bound = 1.0 / (hidden as f64).sqrt();
+        let init = Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        GroupGru {
+            w_ih: path.var("w_ih", &[units, inputs, 3 * hidden], init),
+            w_hh: path.var("w_hh", &[units, hidden, 3 * hidden], init),
+            b_ih: path.var("b_ih", &[units, 1, 3 * hidden], init),
+            b_hh: path.var("b_hh", &[units, 1, 3 * hidden], init),
+            hidden,
+        }
+    }
+
+    /// `x` `[U, N, in]`, `h` `[U, N, H]` → new `h`.
+    pub fn step(&self, x: &Tensor, h: &Tensor) -> Tensor {
+        let gi = self.b_ih.baddbmm(x, &self.w_ih, 1, 1);
+        let gh = self.b_hh.baddbmm(h, &self.w_hh, 1, 1);
+        gru_update(&gi, &gh, h, self.hidden)
+    }
+}
+
+/// Running mean and variance of a feature vector, kept as non-trainable
+/// variables so they travel with the weights. Forward passes only read them;
+/// the learner updates them explicitly (`update`) between training steps, so
+/// actors and the learner's recompute always normalise identically.
+#[derive(Debug)]
+pub struct RunningNorm {
+    mean: Tensor,
+    var: Tensor,
+    count: Tensor,
+}
+
+impl RunningNorm {
+    /// Statistics of a `size`-vector, starting at mean 0, variance 1.
+    pub fn new(path: nn::Path, size: i64) -> RunningNorm {
+        let mean = path.zeros_no_train("mean", &[size]);
+        let var = path.ones_no_train("var", &[size]);
+        let mut count = path.zeros_no_train("count", &[1]);
+        tch::no_grad(|| {
+            let _ = count.fill_(1e-4);
+        });
+        RunningNorm { mean, var, count }
+    }
+
+    /// `(x − mean) / sqrt(var + 1e-8)`, clipped to ±10 as the reference does.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        ((x - &self.mean) / (&self.var + 1e-8).sqrt()).clamp(-10.0, 10.0)
+    }
+
+    /// Folds a batch `[N, size]` into the statistics (parallel-variance update).
+    pub fn update(&mut self, batch: &Tensor) {
+        tch::no_grad(|| {
+            let batch = batch
+                .to_kind(Kind::Float)
+                .reshape([-1, self.mean.size()[0]]);
+            let n = batch.size()[0] as f64;
+            if n == 0.0 {
+                return;
+            }
+            let b_mean = batch.mean_dim(0, false, Kind::Float);
+            let b_var = batch.var_dim(0, false, false);
+            let total = &self.count + n;
+            let delta = &b_mean - &self.mean;
+            let new_mean = &self.mean + &delta * n / &total;
+            let m2 =
+                &self.var * &self.count + b_var * n + delta.square() * &self.count * n / &total;
+            let new_var = m2 / &total;
+            self.mean.copy_(&new_mean);
+            self.var.copy_(&new_var);
+            self.count.copy_(&total);
+        });
+    }
+}

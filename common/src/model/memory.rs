@@ -1,0 +1,458 @@
+//! The agent's memory: an episodic slot memory (one slot per step, multi-head
+//! read, per-episode reference times, consolidation of the most referenced
+//! slots), a Hebbian associative memory with learned meta-parameters, and the
+//! attention that combines both readouts with the controller state as query.
+//!
+//! Every per-env difference (how many slots are filled, whether the Hebbian
+//! matrix was written in this task) is a mask, so the whole batch runs in the
+//! same few calls and an empty memory gives the empty readout for that env
+//! only (bimrl-spec.md D7).
+
+use tch::nn::{self, Init, Module};
+use tch::{Kind, Tensor};
+
+use super::config::{MemoryConfig, ModelConfig, OBS_DIM};
+use super::layers::{linear, linear_no_bias, LinearStack};
+
+/// Per-env memory state. Slot `i` of an env holds what it wrote at step `i`
+/// of the current episode; `len` counts the filled slots.
+#[derive(Debug)]
+pub struct MemoryState {
+    /// `[N, L, 2K + 2V]`: episodic key ‖ episodic value ‖ Hebbian key ‖ Hebbian value.
+    pub slots: Tensor,
+    /// `[N, L]`: attention each slot received this episode (mean over heads).
+    pub refs: Tensor,
+    /// `[N]`: slots written this episode (float).
+    pub len: Tensor,
+    /// `[N, K, V]`: the Hebbian matrix.
+    pub hebb: Tensor,
+    /// `[N]`: 1 once the Hebbian matrix was written in this task.
+    pub hebb_written: Tensor,
+}
+
+impl MemoryState {
+    /// Empty memories for `n` envs.
+    pub fn zeros(cfg: &ModelConfig, n: i64, device: tch::Device) -> MemoryState {
+        let m = cfg.memory.as_ref().expect("memory config");
+        let (k, v) = (cfg.memory_key_size(), value_size(cfg));
+        let opts = (Kind::Float, device);
+        MemoryState {
+            slots: Tensor::zeros([n, m.capacity, 2 * k + 2 * v], opts),
+            refs: Tensor::zeros([n, m.capacity], opts),
+            len: Tensor::zeros([n], opts),
+            hebb: Tensor::zeros([n, k, v], opts),
+            hebb_written: Tensor::zeros([n], opts),
+        }
+    }
+
+    /// Keeps envs where `keep [N]` is 1 and empties the episodic part of the others.
+    pub fn reset_episode(&mut self, keep: &Tensor) {
+        self.slots = &self.slots * keep.reshape([-1, 1, 1]);
+        self.refs = &self.refs * keep.reshape([-1, 1]);
+        self.len = &self.len * keep;
+    }
+
+    /// Keeps envs where `keep [N]` is 1 and empties everything of the others.
+    pub fn reset_task(&mut self, keep: &Tensor) {
+        self.reset_episode(keep);
+        self.hebb = &self.hebb * keep.reshape([-1, 1, 1]);
+        self.hebb_written = &self.hebb_written * keep;
+    }
+
+    /// A copy cut off from the autograd graph.
+    pub fn detach(&self) -> MemoryState {
+        MemoryState {
+            slots: self.slots.detach(),
+            refs: self.refs.detach(),
+            len: self.len.detach(),
+            hebb: self.hebb.detach(),
+            hebb_written: self.hebb_written.detach(),
+        }
+    }
+}
+
+fn value_size(cfg: &ModelConfig) -> i64 {
+    cfg.brim.as_ref().map_or(0, |b| b.controller_out)
+}
+
+/// The non-recurrent memory inputs of one or more steps, computed from the
+/// observation and the belief alone (so a whole sequence is done at once).
+pub struct MemoryQueries {
+    /// `[N, K]` episodic write key.
+    pub epi_key: Tensor,
+    /// `[N, heads, K]` episodic read queries.
+    pub epi_query: Tensor,
+    /// `[N, K]` Hebbian write key (after ReLU).
+    pub hebb_key: Tensor,
+    /// `[N, K]` Hebbian read query (after ReLU).
+    pub hebb_query: Tensor,
+}
+
+impl MemoryQueries {
+    /// Rows `t*n .. (t+1)*n` of queries computed for a flattened `[T·N]` batch.
+    pub fn step(&self, t: i64, n: i64) -> MemoryQueries {
+        MemoryQueries {
+            epi_key: self.epi_key.narrow(0, t * n, n),
+            epi_query: self.epi_query.narrow(0, t * n, n),
+            hebb_key: self.hebb_key.narrow(0, t * n, n),
+            hebb_query: self.hebb_query.narrow(0, t * n, n),
+        }
+    }
+}
+
+/// What a read returns.
+pub struct MemoryRead {
+    /// `[N, V]` combined readout m_t (the controller's memory input).
+    pub combined: Tensor,
+    /// `[N, heads, L]` episodic attention (zeros for empty or unfilled slots).
+    pub attention: Tensor,
+}
+
+/// The memory module.
+#[derive(Debug)]
+pub struct Memory {
+    cfg: MemoryConfig,
+    key_size: i64,
+    value_size: i64,
+    // Episodic.
+    epi_state: nn::Linear,
+    epi_key: LinearStack,
+    epi_value: LinearStack,
+    epi_query: LinearStack,
+    epi_query_heads: nn::Linear,
+    epi_aggregate: nn::Linear,
+    epi_read_key: LinearStack,
+    epi_read_value: LinearStack,
+    // Hebbian.
+    hebb_state: nn::Linear,
+    hebb_key: LinearStack,
+    hebb_value: LinearStack,
+    hebb_query: LinearStack,
+    hebb_query_out: nn::Linear,
+    hebb_aggregate: nn::Linear,
+    hebb_read_key: LinearStack,
+    hebb_read_value: LinearStack,
+    /// γ₊ meta-parameters `[K, V]` (used as exp(A) > 0).
+    pub hebb_a: Tensor,
+    /// γ₋ meta-parameters `[V, V]` (used as exp(B) > 0).
+    pub hebb_b: Tensor,
+    // Combination.
+    combine_query1: nn::Linear,
+    combine_query2: nn::Linear,
+    combine_q: nn::Linear,
+    combine_k: nn::Linear,
+    combine_v: nn::Linear,
+    combine_out: nn::Linear,
+}
+
+impl Memory {
+    /// Built from the model config (which must have `memory` and `brim`).
+    pub fn new(path: nn::Path, cfg: &ModelConfig) -> Memory {
+        let m = cfg.memory.clone().expect("memory config");
+        let k = cfg.memory_key_size();
+        let v = value_size(cfg);
+        let hid = m.stack_hidden;
+        let controller_flat = cfg.brim.as_ref().map_or(0, |b| b.units * b.unit_hidden);
+        let epi = &path / "episodic";
+        let heb = &path / "hebbian";
+        let comb = &path / "combine";
+        Memory {
+            key_size: k,
+            value_size: v,
+            epi_state: linear(&epi / "state", OBS_DIM, m.state_key, 1.0),
+            epi_key: LinearStack::new(&epi / "key", &[k, hid, k, hid, k], false),
+            epi_value: LinearStack::new(&epi / "value", &[v, hid, v, hid, v], false),
+            epi_query: LinearStack::new(&epi / "query", &[k, hid, hid, k], false),
+            epi_query_heads: linear(&epi / "query_heads", k, m.read_heads * k, 1.0),
+            epi_aggregate: linear(&epi / "aggregate", m.read_heads * v, v, 1.0),
+            epi_read_key: LinearStack::new(&epi / "read_key", &[v, hid, v], false),
+            epi_read_value: LinearStack::new(&epi / "read_value", &[v, hid, v], false),
+            hebb_state: linear(&heb / "state", OBS_DIM, m.state_key, 1.0),
+            hebb_key: LinearStack::new(&heb / "key", &[k, hid, hid, k], true),
+            hebb_value: LinearStack::new(&heb / "value", &[v, hid, hid, v], true),
+            hebb_query: LinearStack::new(&heb / "query", &[k, hid, hid, k], false),
+            hebb_query_out: linear(&heb / "query_out", k, k, 1.0),
+            hebb_aggregate: linear(&heb / "aggregate", v, v, 1.0),
+            hebb_read_key: LinearStack::new(&heb / "read_key", &[v, hid, v], false),
+            hebb_read_value: LinearStack::new(&heb / "read_value", &[v, hid, v], false),
+            hebb_a: heb.var(
+                "meta_a",
+                &[k, v],
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.01,
+                },
+            ),
+            hebb_b: heb.var(
+                "meta_b",
+                &[v, v],
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.01,
+                },
+            ),
+            combine_query1: linear(&comb / "query1", controller_flat, controller_flat, 1.0),
+            combine_query2: linear(&comb / "query2", controller_flat, v, 1.0),
+            combine_q: linear_no_bias(&comb / "q", v, v),
+            combine_k: linear_no_bias(&comb / "k", v, v),
+            combine_v: linear_no_bias(&comb / "v", v, v),
+            combine_out: linear_no_bias(&comb / "out", v, v),
+            cfg: m,
+        }
+    }
+
+    /// Write keys and read queries from `obs [M, 148]` and the detached
+    /// belief `[M, 2·latent]`.
+    pub fn queries(&self, obs: &Tensor, belief: &Tensor) -> MemoryQueries {
+        let m = obs.size()[0];
+        let epi_in = Tensor::cat(&[self.epi_state.forward(obs), belief.shallow_clone()], 1);
+        let hebb_in = Tensor::cat(&[self.hebb_state.forward(obs), belief.shallow_clone()], 1);
+        MemoryQueries {
+            epi_key: self.epi_key.forward(&epi_in),
+            epi_query: self
+                .epi_query_heads
+                .forward(&self.epi_query.forward(&epi_in))
+                .reshape([m, self.cfg.read_heads, self.key_size]),
+            hebb_key: self.hebb_key.forward(&hebb_in),
+            hebb_query: self
+                .hebb_query_out
+                .forward(&self.hebb_query.forward(&hebb_in))
+                .relu(),
+        }
+    }
+
+    /// `[N, L]` 1 for filled slots.
+    fn filled(&self, state: &MemoryState) -> Tensor {
+        let slots = Tensor::arange(self.cfg.capacity, (Kind::Float, state.len.device()));
+        slots
+            .unsqueeze(0)
+            .lt_tensor(&state.len.unsqueeze(1))
+            .to_kind(Kind::Float)
+    }
+
+    /// Reads both memories with this step's queries and combines the
+    /// readouts with the controller's previous state `controller [U, N, H]`
+    /// as query. Adds the episodic attention to the reference counters.
+    pub fn read(
+        &self,
+        state: &mut MemoryState,
+        q: &MemoryQueries,
+        controller: &Tensor,
+    ) -> MemoryRead {
+        let n = q.epi_key.size()[0];
+        let (k, v) = (self.key_size, self.value_size);
+        let keys = state.slots.narrow(2, 0, k);
+        let values = state.slots.narrow(2, k, v);
+        let filled = self.filled(state).unsqueeze(1); // [N, 1, L]
+        let scores = q.epi_query.bmm(&keys.transpose(1, 2)) * (1.0 / (k as f64).sqrt());
+        let scores = scores.masked_fill(&filled.eq(0.0), -1e9);
+        // Unfilled slots get exactly 0; an empty memory gives all zeros.
+        let attention = scores.softmax(2, Kind::Float) * &filled;
+        let heads = attention.bmm(&values).reshape([n, -1]);
+        let epi = self.epi_aggregate.forward(&heads);
+        let (epi_k, epi_v) = (
+            self.epi_read_key.forward(&epi),
+            self.epi_read_value.forward(&epi),
+        );
+        state.refs = &state.refs + attention.mean_dim(1, false, Kind::Float).detach();
+
+        let mut tokens_k = vec![epi_k];
+        let mut tokens_v = vec![epi_v];
+        if self.cfg.hebbian {
+            let raw = q.hebb_query.unsqueeze(1).bmm(&state.hebb).squeeze_dim(1);
+            let agg = self.hebb_aggregate.forward(&raw);
+            let written = state.hebb_written.unsqueeze(1);
+            tokens_k.push(self.hebb_read_key.forward(&agg) * &written);
+            tokens_v.push(self.hebb_read_value.forward(&agg) * &written);
+        }
+        let keys = Tensor::stack(&tokens_k, 1); // [N, S, V]
+        let values = Tensor::stack(&tokens_v, 1);
+        let flat = controller.transpose(0, 1).reshape([n, -1]);
+        let query = self
+            .combine_query2
+            .forward(&self.combine_query1.forward(&flat));
+        let combined = self.combine(&query, &keys, &values);
+        MemoryRead {
+            combined,
+            attention,
+        }
+    }
+
+    /// Multi-head attention of one query `[N, V]` over `S` tokens `[N, S, V]`.
+    fn combine(&self, query: &Tensor, keys: &Tensor, values: &Tensor) -> Tensor {
+        let n = query.size()[0];
+        let s = keys.size()[1];
+        let heads = self.cfg.combine_heads;
+        let d = self.value_size / heads;
+        let q = self.combine_q.forward(query).reshape([n, heads, 1, d]);
+        let k = self
+            .combine_k
+            .forward(keys)
+            .reshape([n, s, heads, d])
+            .transpose(1, 2);
+        let v = self
+            .combine_v
+            .forward(values)
+            .reshape([n, s, heads, d])
+            .transpose(1, 2);
+        let att =
+            (q.matmul(&k.transpose(2, 3)) * (1.0 / (d as f64).sqrt())).softmax(3, Kind::Float);
+        self.combine_out
+            .forward(&att.matmul(&v).reshape([n, self.value_size]))
+    }
+
+    /// Writes step t's slot: keys from the queries, values from the controller
+    /// output `o3 [N, V]` (detached: the memory does not train the controller
+    /// through its contents).
+    pub fn write(&self, state: &mut MemoryState, q: &MemoryQueries, o3: &Tensor) {
+        let o3 = o3.detach();
+        let entry = Tensor::cat(
+            &[
+                q.epi_key.shallow_clone(),
+                self.epi_value.forward(&o3),
+                q.hebb_key.shallow_clone(),
+                self.hebb_value.forward(&o3),
+            ],
+            1,
+        );
+        let slot = Tensor::arange(self.cfg.capacity, (Kind::Float, o3.device()))
+            .unsqueeze(0)
+            .eq_tensor(&state.len.unsqueeze(1))
+            .to_kind(Kind::Float); // [N, L]; all zero once the memory is full
+        state.slots = &state.slots + slot.unsqueeze(2) * entry.unsqueeze(1);
+        state.len = (&state.len + 1.0).clamp_max(self.cfg.capacity as f64);
+    }
+
+    /// Reference times r_i = refs_i / (H_e − i) over the episode's own length
+    /// H_e, for filled slots; `-inf` elsewhere (bimrl-spec.md D6).
+    pub fn reference_times(&self, state: &MemoryState) -> Tensor {
+        let idx = Tensor::arange(self.cfg.capacity, (Kind::Float, state.len.device())).unsqueeze(0);
+        let remaining = (state.len.unsqueeze(1) - &idx).clamp_min(1.0);
+        let r = &state.refs / remaining;
+        r.masked_fill(&self.filled(state).eq(0.0), f64::NEG_INFINITY)
+    }
+
+    /// `[N, L]` 1 for the slots consolidated at this episode's end: the top
+    /// `max(1, ⌊fraction·H_e⌋)` filled slots by reference time.
+    pub fn consolidation_mask(&self, state: &MemoryState) -> Tensor {
+        let r = self.reference_times(state);
+        let l = self.cfg.capacity;
+        let order = r.argsort(1, true);
+        let ranks = Tensor::zeros_like(&r).scatter(
+            1,
+            &order,
+            &Tensor::arange(l, (Kind::Float, r.device()))
+                .unsqueeze(0)
+                .expand([r.size()[0], l], false)
+                .contiguous(),
+        );
+        let quota = (&state.len * self.cfg.consolidate_fraction)
+            .floor()
+            .clamp_min(1.0)
+            * state.len.gt(0.0).to_kind(Kind::Float);
+        ranks.lt_tensor(&quota.unsqueeze(1)).to_kind(Kind::Float) * self.filled(state)
+    }
+
+    /// Consolidates the ending episode of envs with `ending [N] = 1` into
+    /// their Hebbian matrix: W ← W + η·ΔW, `hebb_steps` times, with
+    /// ΔW = exp(A)·(w_max − W)ᵀ·C − (exp(B)·Wᵀ·R)ᵀ, C = KᵀV, R = KᵀK over the
+    /// consolidated slots.
+    pub fn consolidate(&self, state: &mut MemoryState, ending: &Tensor) {
+        if !self.cfg.hebbian {
+            return;
+        }
+        let (k, v) = (self.key_size, self.value_size);
+        let chosen = self.consolidation_mask(state).unsqueeze(2); // [N, L, 1]
+        let keys = state.slots.narrow(2, k + v, k) * &chosen;
+        let values = state.slots.narrow(2, 2 * k + v, v);
+        let kt = keys.transpose(1, 2);
+        let corr = kt.bmm(&values); // [N, K, V]
+        let reg = kt.bmm(&keys); // [N, K, K]
+        let gate = (ending * state.len.gt(0.0).to_kind(Kind::Float)).reshape([-1, 1, 1]);
+        let w = hebbian_update(
+            &state.hebb,
+            &self.hebb_a.exp(),
+            &self.hebb_b.exp(),
+            &corr,
+            &reg,
+            &HebbianRule {
+                w_max: self.cfg.w_max,
+                lr: self.cfg.hebb_lr,
+                steps: self.cfg.hebb_steps,
+            },
+            &gate,
+        );
+        state.hebb = w;
+        state.hebb_written = state.hebb_written.maximum(&gate.reshape([-1]));
+    }
+
+    /// The episodic write key of `(obs, belief)` pairs: what newness is
+    /// measured with.
+    pub fn episodic_key(&self, obs: &Tensor, belief: &Tensor) -> Tensor {
+        let epi_in = Tensor::cat(&[self.epi_state.forward(obs), belief.shallow_clone()], 1);
+        self.epi_key.forward(&epi_in)
+    }
+
+    /// Episodic keys `[N, L, K]` and the filled mask `[N, L]` of a state.
+    pub fn episodic_keys(&self, state: &MemoryState) -> (Tensor, Tensor) {
+        (state.slots.narrow(2, 0, self.key_size), self.filled(state))
+    }
+
+    /// Slots per episode.
+    pub fn capacity(&self) -> i64 {
+        self.cfg.capacity
+    }
+}
+
+/// The fixed hyperparameters of the Hebbian rule.
+#[derive(Clone, Copy, Debug)]
+pub struct HebbianRule {
+    /// Weight bound w_max.
+    pub w_max: f64,
+    /// Step size η.
+    pub lr: f64,
+    /// Inner iterations.
+    pub steps: i64,
+}
+
+/// `steps` iterations of W ← W + η·gate·ΔW with
+/// ΔW = A·(w_max − W)ᵀ·C − (B·Wᵀ·R)ᵀ, for `w [N, K, V]`, rates `a [K, V]`,
+/// `b [V, V]`, correlations `corr = KᵀV [N, K, V]`, `reg = KᵀK [N, K, K]`
+/// and `gate [N, 1, 1]`.
+pub fn hebbian_update(
+    w: &Tensor,
+    a: &Tensor,
+    b: &Tensor,
+    corr: &Tensor,
+    reg: &Tensor,
+    rule: &HebbianRule,
+    gate: &Tensor,
+) -> Tensor {
+    let size = w.size();
+    let (n, k, v) = (size[0], size[1], size[2]);
+    let a = a.unsqueeze(0).expand([n, k, v], false);
+    let b = b.unsqueeze(0).expand([n, v, v], false);
+    let mut w = w.shallow_clone();
+    for _ in 0..rule.steps {
+        let grow = a.bmm(&(-&w + rule.w_max).transpose(1, 2)).bmm(corr);
+        let decay = b.bmm(&w.transpose(1, 2)).bmm(reg).transpose(1, 2);
+        w = &w + (grow - decay) * rule.lr * gate;
+    }
+    w
+}
+
+/// Distance from each `query [N, K]` to its `k`-th nearest key among the
+/// filled slots (`keys [N, L, K]`, `filled [N, L]`), 0 where fewer than `k`
+/// slots are filled: the newness factor α_t of the intrinsic reward.
+pub fn kth_nearest_distance(keys: &Tensor, filled: &Tensor, query: &Tensor, k: i64) -> Tensor {
+    let dist = (keys - query.unsqueeze(1))
+        .square()
+        .sum_dim_intlist(2, false, Kind::Float)
+        .sqrt();
+    let dist = dist.masked_fill(&filled.eq(0.0), f64::INFINITY);
+    let kk = k.min(dist.size()[1]);
+    let (vals, _) = dist.topk(kk, 1, false, true);
+    let kth = vals.select(1, kk - 1);
+    let enough = filled.sum_dim_intlist(1, false, Kind::Float).ge(k as f64);
+    kth.where_self(&enough, &kth.zeros_like())
+}

@@ -1,0 +1,462 @@
+//! Unit tests of the model: shapes and masks of every block, top-k gating, the
+//! Hebbian rule on a hand-computed example, reference times and
+//! consolidation, per-env resets, the nearest-key distance, the agreement of
+//! the one-step and whole-sequence paths, and weight files.
+
+use tch::{Device, Kind, Tensor};
+
+use super::brim::BrimCell;
+use super::config::{ModelConfig, PRESETS};
+use super::memory::{hebbian_update, kth_nearest_distance, HebbianRule, MemoryState};
+use super::{Agent, RecurrentState, SequenceInputs, SequenceOutput};
+
+const CPU: Device = Device::Cpu;
+
+/// A random `[T, N]` trajectory batch with the given episode and task starts.
+fn inputs(
+    agent: &Agent,
+    t_len: i64,
+    n: i64,
+    episode_starts: &[(i64, i64)],
+    task_starts: &[(i64, i64)],
+) -> SequenceInputs {
+    tch::manual_seed(7);
+    let images = Tensor::randint(11, [t_len, n, 147], (Kind::Float, CPU));
+    let prev_actions = Tensor::randint(7, [t_len, n], (Kind::Int64, CPU));
+    let rewards = Tensor::rand([t_len, n], (Kind::Float, CPU))
+        .gt(0.9)
+        .to_kind(Kind::Float)
+        * 0.7;
+    let episode_start = Tensor::zeros([t_len, n], (Kind::Float, CPU));
+    let task_start = Tensor::zeros([t_len, n], (Kind::Float, CPU));
+    for &(t, i) in task_starts {
+        let _ = task_start.get(t).get(i).fill_(1.0);
+        let _ = episode_start.get(t).get(i).fill_(1.0);
+    }
+    for &(t, i) in episode_starts {
+        let _ = episode_start.get(t).get(i).fill_(1.0);
+    }
+    let latent_noise = agent.model.sample_noise(t_len, n, CPU);
+    SequenceInputs {
+        images,
+        prev_actions,
+        rewards,
+        episode_start,
+        task_start,
+        latent_noise,
+    }
+}
+
+fn step_of(x: &SequenceInputs, t: i64) -> SequenceInputs {
+    SequenceInputs {
+        images: x.images.narrow(0, t, 1),
+        prev_actions: x.prev_actions.narrow(0, t, 1),
+        rewards: x.rewards.narrow(0, t, 1),
+        episode_start: x.episode_start.narrow(0, t, 1),
+        task_start: x.task_start.narrow(0, t, 1),
+        latent_noise: x.latent_noise.narrow(0, t, 1),
+    }
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a - b).abs().max().double_value(&[])
+}
+
+fn outputs_of(out: &SequenceOutput) -> Vec<(&'static str, Tensor)> {
+    let mut v = vec![
+        ("logits", out.logits.shallow_clone()),
+        ("values", out.values.shallow_clone()),
+    ];
+    for (name, t) in [
+        ("latent_mean", &out.latent_mean),
+        ("latent_logvar", &out.latent_logvar),
+        ("world_model_out", &out.world_model_out),
+        ("value_predictor_out", &out.value_predictor_out),
+        ("controller_out", &out.controller_out),
+        ("memory_read", &out.memory_read),
+    ] {
+        if let Some(t) = t {
+            v.push((name, t.shallow_clone()));
+        }
+    }
+    v
+}
+
+#[test]
+fn every_preset_produces_the_documented_shapes() {
+    for name in PRESETS {
+        let cfg = ModelConfig::preset(name, 20).expect(name);
+        let agent = Agent::new(&cfg, CPU, 1);
+        let x = inputs(&agent, 6, 3, &[(3, 1)], &[(0, 0), (0, 1), (0, 2)]);
+        let state = agent.model.initial_state(3, CPU);
+        let (out, next) = agent.model.forward(&x, &state);
+        assert_eq!(out.logits.size(), [6, 3, 7], "{name}");
+        assert_eq!(out.values.size(), [6, 3], "{name}");
+        assert_eq!(
+            out.encoder_hidden.size(),
+            [6, 3, cfg.encoder.hidden],
+            "{name}"
+        );
+        let vae = cfg.decoders.is_some();
+        assert_eq!(
+            out.latent_mean.as_ref().map(Tensor::size),
+            vae.then(|| vec![6, 3, 8]),
+            "{name}"
+        );
+        let brim = cfg.brim.as_ref();
+        assert_eq!(
+            out.controller_out.as_ref().map(Tensor::size),
+            brim.map(|_| vec![6, 3, 16]),
+            "{name}"
+        );
+        assert_eq!(
+            out.world_model_out.as_ref().map(Tensor::size),
+            brim.filter(|b| b.world_model).map(|_| vec![6, 3, 8]),
+            "{name}"
+        );
+        assert_eq!(
+            out.value_predictor_out.as_ref().map(Tensor::size),
+            brim.filter(|b| b.value_predictor).map(|_| vec![6, 3, 16]),
+            "{name}"
+        );
+        assert_eq!(
+            out.memory_read.as_ref().map(Tensor::size),
+            cfg.memory.as_ref().map(|_| vec![6, 3, 16]),
+            "{name}"
+        );
+        if let Some(m) = &next.memory {
+            assert_eq!(m.slots.size(), [3, 20, 2 * 48 + 2 * 16], "{name}");
+            // 6 steps written for envs 0 and 2, 3 for env 1 (its episode restarted at t = 3).
+            assert_eq!(
+                Vec::<f32>::try_from(&m.len).expect("len"),
+                [6.0, 3.0, 6.0],
+                "{name}"
+            );
+            assert_eq!(
+                Vec::<f32>::try_from(&m.hebb_written).expect("w"),
+                [0.0, 1.0, 0.0],
+                "{name}"
+            );
+        }
+        assert!(
+            out.logits.isfinite().all().int64_value(&[]) == 1,
+            "{name}: non-finite logits"
+        );
+    }
+}
+
+#[test]
+fn one_step_and_whole_sequence_paths_agree_across_boundaries() {
+    for name in ["bimrl", "bimrl-no-value-pred", "varibad", "rl2"] {
+        let cfg = ModelConfig::preset(name, 12).expect(name);
+        let agent = Agent::new(&cfg, CPU, 3);
+        let (t_len, n) = (30, 3);
+        // Env 0: episodes start at 0, 9, 20. Env 1: a new task at 14.
+        // Env 2: episodes of 12 steps (the full capacity), then a task start.
+        let x = inputs(
+            &agent,
+            t_len,
+            n,
+            &[(9, 0), (20, 0), (5, 1), (12, 2)],
+            &[(0, 0), (0, 1), (0, 2), (14, 1), (24, 2)],
+        );
+        let state = agent.model.initial_state(n, CPU);
+        let (seq, seq_state) = agent.model.forward(&x, &state);
+        let mut step_state = agent.model.initial_state(n, CPU);
+        let mut per_step: Vec<Vec<(&'static str, Tensor)>> = Vec::new();
+        for t in 0..t_len {
+            let out = agent.model.act(&mut step_state, &step_of(&x, t), true);
+            per_step.push(outputs_of(&out.output));
+        }
+        for (i, (field, whole)) in outputs_of(&seq).into_iter().enumerate() {
+            let stepped = Tensor::cat(
+                &per_step
+                    .iter()
+                    .map(|o| o[i].1.shallow_clone())
+                    .collect::<Vec<_>>(),
+                0,
+            );
+            let d = max_diff(&whole, &stepped);
+            assert!(d < 1e-5, "{name}: {field} differs by {d}");
+        }
+        for (a, b) in seq_state.tensors().into_iter().zip(step_state.tensors()) {
+            assert!(max_diff(a, b) < 1e-5, "{name}: final states differ");
+        }
+    }
+}
+
+#[test]
+fn nothing_survives_a_task_end() {
+    let cfg = ModelConfig::preset("bimrl", 10).expect("bimrl");
+    let agent = Agent::new(&cfg, CPU, 5);
+    let (t_len, n) = (16, 2);
+    let x = inputs(
+        &agent,
+        t_len,
+        n,
+        &[(4, 0), (6, 1)],
+        &[(0, 0), (0, 1), (9, 0), (9, 1)],
+    );
+    let (whole, _) = agent.model.forward(&x, &agent.model.initial_state(n, CPU));
+    // The same steps from the task start at t = 9 with a fresh state.
+    let tail = SequenceInputs {
+        images: x.images.narrow(0, 9, 7),
+        prev_actions: x.prev_actions.narrow(0, 9, 7),
+        rewards: x.rewards.narrow(0, 9, 7),
+        episode_start: x.episode_start.narrow(0, 9, 7),
+        task_start: x.task_start.narrow(0, 9, 7),
+        latent_noise: x.latent_noise.narrow(0, 9, 7),
+    };
+    let (fresh, _) = agent
+        .model
+        .forward(&tail, &agent.model.initial_state(n, CPU));
+    for ((field, a), (_, b)) in outputs_of(&whole).into_iter().zip(outputs_of(&fresh)) {
+        let d = max_diff(&a.narrow(0, 9, 7), &b);
+        assert!(d < 1e-5, "{field} remembers the previous task (diff {d})");
+    }
+}
+
+#[test]
+fn per_env_resets_touch_only_masked_envs() {
+    let cfg = ModelConfig::preset("bimrl", 8).expect("bimrl");
+    let agent = Agent::new(&cfg, CPU, 2);
+    let x = inputs(&agent, 5, 3, &[], &[(0, 0), (0, 1), (0, 2)]);
+    let (_, mut state) = agent.model.forward(&x, &agent.model.initial_state(3, CPU));
+    // |x| summed per tensor for env i (levels keep envs on axis 1).
+    let norms = |s: &RecurrentState, i: i64| -> Vec<f64> {
+        let sum = |t: &Tensor| t.abs().sum(Kind::Double).double_value(&[]);
+        let mut v = vec![sum(&s.encoder.get(i))];
+        for level in [&s.world_model, &s.value_predictor, &s.controller]
+            .into_iter()
+            .flatten()
+        {
+            v.push(sum(&level.select(1, i)));
+        }
+        if let Some(m) = &s.memory {
+            v.extend([
+                sum(&m.slots.get(i)),
+                sum(&m.refs.get(i)),
+                sum(&m.len.get(i)),
+            ]);
+        }
+        v
+    };
+    let before: Vec<Vec<f64>> = (0..3).map(|i| norms(&state, i)).collect();
+    state.reset_episode(&[false, true, false]);
+    let m = state.memory.as_ref().expect("memory");
+    assert_eq!(Vec::<f32>::try_from(&m.len).expect("len"), [5.0, 0.0, 5.0]);
+    let mid: Vec<Vec<f64>> = (0..3).map(|i| norms(&state, i)).collect();
+    // Env 1 lost its episodic memory only; envs 0 and 2 are untouched.
+    assert_eq!(mid[0], before[0]);
+    assert_eq!(mid[2], before[2]);
+    assert_eq!(mid[1][..4], before[1][..4]);
+    assert_eq!(mid[1][4..], [0.0, 0.0, 0.0]);
+    state.reset_task(&[true, false, false]);
+    let after: Vec<Vec<f64>> = (0..3).map(|i| norms(&state, i)).collect();
+    assert!(
+        after[0].iter().all(|&x| x == 0.0),
+        "env 0 keeps task state: {:?}",
+        after[0]
+    );
+    assert_eq!(after[2], before[2]);
+}
+
+#[test]
+fn top_k_gating_switches_off_the_units_most_drawn_to_the_null_input() {
+    let cfg = ModelConfig::bimrl(8);
+    let vs = tch::nn::VarStore::new(CPU);
+    let cell = BrimCell::new(vs.root() / "cell", cfg.brim.as_ref().expect("brim"), 24);
+    // 4 units, top-3: the unit with the largest null probability goes off.
+    let null_prob = Tensor::from_slice(&[0.1f32, 0.7, 0.3, 0.2, 0.9, 0.1, 0.5, 0.6]).view([2, 4]);
+    let mask = cell.top_k_mask(&null_prob);
+    assert_eq!(
+        Vec::<f32>::try_from(mask.view([-1])).expect("mask"),
+        [1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0]
+    );
+}
+
+#[test]
+fn brim_step_keeps_inactive_units_unchanged() {
+    let cfg = ModelConfig::bimrl(8);
+    let brim = cfg.brim.as_ref().expect("brim");
+    tch::manual_seed(0);
+    let vs = tch::nn::VarStore::new(CPU);
+    let cell = BrimCell::new(vs.root() / "cell", brim, 24);
+    let x = Tensor::randn([5, 1, 24], (Kind::Float, CPU));
+    let h = Tensor::randn([4, 5, 8], (Kind::Float, CPU));
+    let step = cell.step(&cell.project(&x), &h);
+    assert_eq!(step.hidden.size(), [4, 5, 8]);
+    assert_eq!(step.active.size(), [5, 4]);
+    let active: Vec<f32> =
+        Vec::try_from(step.active.sum_dim_intlist(1, false, Kind::Float)).expect("active");
+    assert!(active.iter().all(|&a| a == 3.0), "top-3 of 4: {active:?}");
+    let inactive = step.active.eq(0.0).transpose(0, 1); // [U, N]
+    let unchanged = (&step.hidden - &h)
+        .abs()
+        .sum_dim_intlist(2, false, Kind::Float)
+        .eq(0.0);
+    assert!(
+        inactive
+            .logical_and(&unchanged.logical_not())
+            .any()
+            .int64_value(&[])
+            == 0
+    );
+}
+
+#[test]
+fn hebbian_rule_matches_a_hand_computed_2x2_example() {
+    let w = Tensor::from_slice(&[0.0f32, 0.02, 0.01, 0.0]).view([1, 2, 2]);
+    let a = Tensor::from_slice(&[1.0f32, 0.5, 0.0, 2.0]).view([2, 2]);
+    let b = Tensor::from_slice(&[1.0f32, 0.0, 0.0, 1.0]).view([2, 2]);
+    // Two consolidated slots: keys (1, 0), (0, 1); values (1, 2), (3, 4).
+    let keys = Tensor::from_slice(&[1.0f32, 0.0, 0.0, 1.0]).view([1, 2, 2]);
+    let values = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 4.0]).view([1, 2, 2]);
+    let corr = keys.transpose(1, 2).bmm(&values);
+    let reg = keys.transpose(1, 2).bmm(&keys);
+    let rule = HebbianRule {
+        w_max: 0.1,
+        lr: 0.5,
+        steps: 1,
+    };
+    let got = hebbian_update(
+        &w,
+        &a,
+        &b,
+        &corr,
+        &reg,
+        &rule,
+        &Tensor::ones([1, 1, 1], (Kind::Float, CPU)),
+    );
+    // (w_max − W)ᵀ = [[0.1, 0.09], [0.08, 0.1]]; A·that = [[0.14, 0.14], [0.16, 0.2]];
+    // ·C (C = [[1, 2], [3, 4]]) = [[0.56, 0.84], [0.76, 1.12]].
+    // B·Wᵀ·R = Wᵀ = [[0, 0.01], [0.02, 0]]; transposed = W = [[0, 0.02], [0.01, 0]].
+    // ΔW = [[0.56, 0.82], [0.75, 1.12]]; W + 0.5·ΔW:
+    let want = [0.28f32, 0.43, 0.385, 0.56];
+    let got: Vec<f32> = Vec::try_from(got.view([-1])).expect("w");
+    for (g, w) in got.iter().zip(want) {
+        assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
+    }
+    // A gate of 0 leaves W alone.
+    let same = hebbian_update(
+        &w,
+        &a,
+        &b,
+        &corr,
+        &reg,
+        &rule,
+        &Tensor::zeros([1, 1, 1], (Kind::Float, CPU)),
+    );
+    assert_eq!(max_diff(&same, &w), 0.0);
+}
+
+#[test]
+fn reference_times_and_consolidation_on_a_hand_made_history() {
+    let cfg = ModelConfig::bimrl(6);
+    let agent = Agent::new(&cfg, CPU, 0);
+    let mem = agent.model.memory.as_ref().expect("memory");
+    let mut state = MemoryState::zeros(&cfg, 2, CPU);
+    // Env 0: a 4-step episode. Slot i received attention refs[i] over the
+    // H_e − i later steps. Env 1: a 1-step episode.
+    state.len = Tensor::from_slice(&[4.0f32, 1.0]);
+    state.refs = Tensor::from_slice(&[
+        1.2f32, 0.9, 0.8, 0.0, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0,
+    ])
+    .view([2, 6]);
+    let r: Vec<f32> = Vec::try_from(mem.reference_times(&state).view([-1])).expect("r");
+    // 1.2/4, 0.9/3, 0.8/2, 0/1 for the filled slots; -inf elsewhere.
+    assert!(
+        (r[0] - 0.3).abs() < 1e-6
+            && (r[1] - 0.3).abs() < 1e-6
+            && (r[2] - 0.4).abs() < 1e-6
+            && r[3] == 0.0
+    );
+    assert!(r[4].is_infinite() && r[5].is_infinite());
+    assert!((r[6] - 0.3).abs() < 1e-6 && r[7].is_infinite());
+    // Top 50%: two slots of env 0 — slot 2 (0.4) and one of the tied 0.3s —
+    // and never an unfilled slot; env 1 keeps its single slot.
+    let chosen: Vec<f32> = Vec::try_from(mem.consolidation_mask(&state).view([-1])).expect("mask");
+    assert_eq!(chosen[2], 1.0);
+    assert_eq!(chosen[3], 0.0);
+    assert_eq!(chosen[..6].iter().sum::<f32>(), 2.0);
+    assert_eq!(chosen[6..], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+}
+
+#[test]
+fn kth_nearest_key_distance() {
+    // One env, 3 filled slots of 4; query at the origin.
+    let keys = Tensor::from_slice(&[3.0f32, 4.0, 1.0, 0.0, 0.0, 2.0, 0.0, 0.0]).view([1, 4, 2]);
+    let filled = Tensor::from_slice(&[1.0f32, 1.0, 1.0, 0.0]).view([1, 4]);
+    let query = Tensor::zeros([1, 2], (Kind::Float, CPU));
+    let d = |k| kth_nearest_distance(&keys, &filled, &query, k).double_value(&[0]);
+    assert!((d(1) - 1.0).abs() < 1e-6);
+    assert!((d(2) - 2.0).abs() < 1e-6);
+    assert!((d(3) - 5.0).abs() < 1e-6);
+    // The unfilled slot at the origin is never the nearest; too few slots → 0.
+    assert_eq!(d(4), 0.0);
+}
+
+#[test]
+fn weights_round_trip_and_refuse_another_config() {
+    let cfg = ModelConfig::preset("bimrl", 10).expect("bimrl");
+    let agent = Agent::new(&cfg, CPU, 11);
+    let dir = std::env::temp_dir().join(format!("bimrl-weights-{}", std::process::id()));
+    agent.save(&dir).expect("save");
+    let loaded = Agent::load(&dir, CPU).expect("load");
+    let x = inputs(&agent, 5, 2, &[], &[(0, 0), (0, 1)]);
+    let (a, _) = agent.model.forward(&x, &agent.model.initial_state(2, CPU));
+    let (b, _) = loaded
+        .model
+        .forward(&x, &loaded.model.initial_state(2, CPU));
+    assert_eq!(max_diff(&a.logits, &b.logits), 0.0);
+    // Same seed, same weights; another seed, other weights.
+    let again = Agent::new(&cfg, CPU, 11);
+    let (c, _) = again.model.forward(&x, &again.model.initial_state(2, CPU));
+    assert_eq!(max_diff(&a.logits, &c.logits), 0.0);
+    let other = Agent::new(&cfg, CPU, 12);
+    let (d, _) = other.model.forward(&x, &other.model.initial_state(2, CPU));
+    assert!(max_diff(&a.logits, &d.logits) > 0.0);
+    // Into a different config: the message names what differs.
+    let mut small = ModelConfig::preset("bimrl", 10).expect("bimrl");
+    small.encoder.hidden = 32;
+    let mut wrong = Agent::new(&small, CPU, 0);
+    let err = wrong.load_weights(&dir).unwrap_err().to_string();
+    assert!(
+        err.contains("encoder.hidden") && err.contains("64") && err.contains("32"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn describe_lists_modules_with_parameter_counts() {
+    let agent = Agent::new(&ModelConfig::preset("bimrl", 80).expect("bimrl"), CPU, 0);
+    let text = agent.describe();
+    for module in [
+        "encoder",
+        "world_model",
+        "value_predictor",
+        "controller",
+        "memory",
+        "episodic",
+        "hebbian",
+        "policy",
+    ] {
+        assert!(text.contains(module), "{module} missing:\n{text}");
+    }
+    let total: i64 = agent
+        .vs
+        .trainable_variables()
+        .iter()
+        .map(|t| t.size().iter().product::<i64>())
+        .sum();
+    assert!(agent
+        .vs
+        .trainable_variables()
+        .iter()
+        .all(|t| t.requires_grad()));
+    assert!(
+        text.starts_with(&format!("model (bimrl): {total} parameters")),
+        "{text}"
+    );
+}
