@@ -3,6 +3,8 @@
 //! # Layout
 //! - [`minigrid`]: the seed-exact MiniGrid engine and the meta-RL task
 //!   wrapper (no tch, no IO).
+//! - [`model`]: the BIMRL agent and its baselines in tch.
+//! - [`rollout`]: plain whole-task trajectory types shared by actors and learner.
 //! - [`torch_smoke`]: a minimal libtorch check that proves the link works.
 //!
 //! Architecture Invariant: `common` depends on no other crate of this
@@ -10,4 +12,5 @@
 
 pub mod minigrid;
 pub mod model;
+pub mod rollout;
 pub mod torch_smoke;
