@@ -17,4 +17,6 @@ echo "[test] cargo test"
 cargo test --workspace
 echo "[test] MiniGrid parity on unseen seeds against the Python reference"
 bash scripts/check-minigrid-parity.sh --seeds 1000-1005 --steps 120
+echo "[test] Kubernetes manifests: render both overlays and validate against the API schemas"
+bash deploy/k8s/validate.sh
 echo "[test] all checks passed"

@@ -5,6 +5,8 @@
 //! pulls arrive with the distributed-system issue. Running it says so and
 //! exits non-zero rather than pretending to act.
 
+pub mod client;
+
 use anyhow::{bail, Result};
 use clap::Parser;
 

@@ -1,34 +1,31 @@
 //! The learner: receives whole-task trajectories, trains BIMRL (PPO + ELBO +
 //! value prediction + memory losses) and broadcasts versioned weights.
 //!
-//! Only the command line exists so far; the trainer and the gRPC service
-//! arrive with the learning and distributed-system issues. Running it says
-//! so and exits non-zero rather than pretending to train.
+//! # Layout
+//! - [`config`]: `TrainConfig` (TOML, documented fields, per-variant presets).
+//! - [`batch`], [`buffer`]: tasks → padded tensors; the VAE task buffer.
+//! - [`losses`]: GAE, PPO, ELBO, value prediction, memory losses (pure functions).
+//! - [`exploration`]: RND bonuses of the BeBold and HyperX baselines.
+//! - [`optim`]: Adam with groups and checkpointable state; schedules.
+//! - [`update`]: `Learner::update`, the one update used in-process and distributed.
+//! - [`trainer`], [`eval`], [`plot`]: the in-process trainer, held-out evaluation,
+//!   learning-curve PNGs.
+//! - [`service`], [`auth`], [`metrics`]: the gRPC service, token check, Prometheus.
+//! - [`cli`]: the command line.
 
-use anyhow::{bail, Result};
-use clap::Parser;
+pub mod auth;
+pub mod batch;
+pub mod buffer;
+pub mod cli;
+pub mod config;
+pub mod eval;
+pub mod exploration;
+pub mod losses;
+pub mod metrics;
+pub mod optim;
+pub mod plot;
+pub mod service;
+pub mod trainer;
+pub mod update;
 
-/// Command line of `learner`.
-#[derive(Parser, Debug)]
-#[command(
-    name = "learner",
-    version,
-    about = "BIMRL learner: trains on trajectories streamed by actors"
-)]
-pub struct Args {
-    /// Port of the gRPC service.
-    #[arg(long, default_value_t = 50051)]
-    pub port: u16,
-    /// MiniGrid env id of the tasks.
-    #[arg(long, default_value = "MiniGrid-MultiRoom-N4-S5-v1")]
-    pub env: String,
-}
-
-/// Runs the learner.
-pub fn run(args: Args) -> Result<()> {
-    common::minigrid::lookup(&args.env)?;
-    bail!(
-        "the learner cannot serve on port {} yet: training is not implemented in this build",
-        args.port
-    )
-}
+pub use cli::{run, Args};

@@ -3,6 +3,9 @@
 //!
 //! - `cli`: the thin binaries' command lines.
 //! - `tidy`: repository-wide style rules that a compiler does not check.
+//! - `net`: the actor's client against the learner's service over loopback.
+
+mod net;
 
 mod cli {
     use clap::Parser;

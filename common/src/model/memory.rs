@@ -18,8 +18,14 @@ use super::layers::{linear, linear_no_bias, LinearStack};
 /// of the current episode; `len` counts the filled slots.
 #[derive(Debug)]
 pub struct MemoryState {
-    /// `[N, L, 2K + 2V]`: episodic key ‖ episodic value ‖ Hebbian key ‖ Hebbian value.
-    pub slots: Tensor,
+    /// `[N, L, K]` episodic keys.
+    pub epi_keys: Tensor,
+    /// `[N, L, V]` episodic values.
+    pub epi_values: Tensor,
+    /// `[N, L, K]` Hebbian-encoded keys, for consolidation.
+    pub hebb_keys: Tensor,
+    /// `[N, L, V]` Hebbian-encoded values, for consolidation.
+    pub hebb_values: Tensor,
     /// `[N, L]`: attention each slot received this episode (mean over heads).
     pub refs: Tensor,
     /// `[N]`: slots written this episode (float).
@@ -37,7 +43,10 @@ impl MemoryState {
         let (k, v) = (cfg.memory_key_size(), value_size(cfg));
         let opts = (Kind::Float, device);
         MemoryState {
-            slots: Tensor::zeros([n, m.capacity, 2 * k + 2 * v], opts),
+            epi_keys: Tensor::zeros([n, m.capacity, k], opts),
+            epi_values: Tensor::zeros([n, m.capacity, v], opts),
+            hebb_keys: Tensor::zeros([n, m.capacity, k], opts),
+            hebb_values: Tensor::zeros([n, m.capacity, v], opts),
             refs: Tensor::zeros([n, m.capacity], opts),
             len: Tensor::zeros([n], opts),
             hebb: Tensor::zeros([n, k, v], opts),
@@ -47,7 +56,11 @@ impl MemoryState {
 
     /// Keeps envs where `keep [N]` is 1 and empties the episodic part of the others.
     pub fn reset_episode(&mut self, keep: &Tensor) {
-        self.slots = &self.slots * keep.reshape([-1, 1, 1]);
+        let k3 = keep.reshape([-1, 1, 1]);
+        self.epi_keys = &self.epi_keys * &k3;
+        self.epi_values = &self.epi_values * &k3;
+        self.hebb_keys = &self.hebb_keys * &k3;
+        self.hebb_values = &self.hebb_values * &k3;
         self.refs = &self.refs * keep.reshape([-1, 1]);
         self.len = &self.len * keep;
     }
@@ -62,7 +75,10 @@ impl MemoryState {
     /// A copy cut off from the autograd graph.
     pub fn detach(&self) -> MemoryState {
         MemoryState {
-            slots: self.slots.detach(),
+            epi_keys: self.epi_keys.detach(),
+            epi_values: self.epi_values.detach(),
+            hebb_keys: self.hebb_keys.detach(),
+            hebb_values: self.hebb_values.detach(),
             refs: self.refs.detach(),
             len: self.len.detach(),
             hebb: self.hebb.detach(),
@@ -175,7 +191,7 @@ impl Memory {
             hebb_aggregate: linear(&heb / "aggregate", v, v, 1.0),
             hebb_read_key: LinearStack::new(&heb / "read_key", &[v, hid, v], false),
             hebb_read_value: LinearStack::new(&heb / "read_value", &[v, hid, v], false),
-            hebb_a: heb.var(
+            hebb_a: heb.set_group(super::GROUP_HEBB_META).var(
                 "meta_a",
                 &[k, v],
                 Init::Randn {
@@ -183,7 +199,7 @@ impl Memory {
                     stdev: 0.01,
                 },
             ),
-            hebb_b: heb.var(
+            hebb_b: heb.set_group(super::GROUP_HEBB_META).var(
                 "meta_b",
                 &[v, v],
                 Init::Randn {
@@ -238,23 +254,28 @@ impl Memory {
         state: &mut MemoryState,
         q: &MemoryQueries,
         controller: &Tensor,
+        exclusive: bool,
     ) -> MemoryRead {
         let n = q.epi_key.size()[0];
-        let (k, v) = (self.key_size, self.value_size);
-        let keys = state.slots.narrow(2, 0, k);
-        let values = state.slots.narrow(2, k, v);
+        let k = self.key_size;
+        let (keys, values) = (&state.epi_keys, &state.epi_values);
         let filled = self.filled(state).unsqueeze(1); // [N, 1, L]
         let scores = q.epi_query.bmm(&keys.transpose(1, 2)) * (1.0 / (k as f64).sqrt());
         let scores = scores.masked_fill(&filled.eq(0.0), -1e9);
         // Unfilled slots get exactly 0; an empty memory gives all zeros.
         let attention = scores.softmax(2, Kind::Float) * &filled;
-        let heads = attention.bmm(&values).reshape([n, -1]);
+        let heads = attention.bmm(values).reshape([n, -1]);
         let epi = self.epi_aggregate.forward(&heads);
         let (epi_k, epi_v) = (
             self.epi_read_key.forward(&epi),
             self.epi_read_value.forward(&epi),
         );
-        state.refs = &state.refs + attention.mean_dim(1, false, Kind::Float).detach();
+        let referenced = attention.mean_dim(1, false, Kind::Float).detach();
+        if exclusive {
+            let _ = state.refs.g_add_(&referenced);
+        } else {
+            state.refs = &state.refs + referenced;
+        }
 
         let mut tokens_k = vec![epi_k];
         let mut tokens_v = vec![epi_v];
@@ -304,23 +325,84 @@ impl Memory {
     /// Writes step t's slot: keys from the queries, values from the controller
     /// output `o3 [N, V]` (detached: the memory does not train the controller
     /// through its contents).
-    pub fn write(&self, state: &mut MemoryState, q: &MemoryQueries, o3: &Tensor) {
+    ///
+    /// With `exclusive` the state's tensors are updated in place (acting
+    /// under no-grad, where nobody else holds them); otherwise out of place,
+    /// keeping the autograd graph.
+    /// Returns the encoded episodic value written `[N, V]`.
+    pub fn write(
+        &self,
+        state: &mut MemoryState,
+        q: &MemoryQueries,
+        o3: &Tensor,
+        exclusive: bool,
+    ) -> Tensor {
         let o3 = o3.detach();
-        let entry = Tensor::cat(
-            &[
-                q.epi_key.shallow_clone(),
-                self.epi_value.forward(&o3),
-                q.hebb_key.shallow_clone(),
-                self.hebb_value.forward(&o3),
-            ],
-            1,
-        );
-        let slot = Tensor::arange(self.cfg.capacity, (Kind::Float, o3.device()))
-            .unsqueeze(0)
-            .eq_tensor(&state.len.unsqueeze(1))
-            .to_kind(Kind::Float); // [N, L]; all zero once the memory is full
-        state.slots = &state.slots + slot.unsqueeze(2) * entry.unsqueeze(1);
-        state.len = (&state.len + 1.0).clamp_max(self.cfg.capacity as f64);
+        let epi_value = self.epi_value.forward(&o3);
+        let hebb_value = self.hebb_value.forward(&o3);
+        let cap = self.cfg.capacity;
+        let n = o3.size()[0];
+        // Slot `len` of each env; a full memory drops the entry (adds zero).
+        let room = state.len.lt(cap as f64).to_kind(Kind::Float).unsqueeze(1);
+        let entries = [
+            (&mut state.epi_keys, &q.epi_key * &room),
+            (&mut state.epi_values, &epi_value * &room),
+            (&mut state.hebb_keys, &q.hebb_key * &room),
+            (&mut state.hebb_values, hebb_value * &room),
+        ];
+        if exclusive {
+            let rows = Tensor::arange(n, (Kind::Int64, o3.device()));
+            let cols = state.len.clamp_max((cap - 1) as f64).to_kind(Kind::Int64);
+            let index = [Some(rows), Some(cols)];
+            for (dst, entry) in entries {
+                let _ = dst.index_put_(&index, &entry, true);
+            }
+        } else {
+            // Out of place, keeping the graph: a one-hot blend is far cheaper
+            // under autograd than `index_put` on CPU.
+            let slot = Tensor::arange(cap, (Kind::Float, o3.device()))
+                .unsqueeze(0)
+                .eq_tensor(&state.len.unsqueeze(1))
+                .to_kind(Kind::Float)
+                .unsqueeze(2); // [N, L, 1]
+            for (dst, entry) in entries {
+                *dst = &*dst + &slot * entry.unsqueeze(1);
+            }
+        }
+        state.len = (&state.len + 1.0).clamp_max(cap as f64);
+        epi_value
+    }
+
+    /// The episodic value readout for `Q` queries per env `[N, Q, heads, K]`
+    /// over `S` stored events (`keys [N, S, K]`, `values [N, S, V]`), each query
+    /// seeing the events where `visible [N, Q, S]` is 1: what the memory-
+    /// retrieval loss regresses on the stored values.
+    pub fn retrieve(
+        &self,
+        queries: &Tensor,
+        keys: &Tensor,
+        values: &Tensor,
+        visible: &Tensor,
+    ) -> Tensor {
+        let size = queries.size();
+        let (n, q, heads, k) = (size[0], size[1], size[2], size[3]);
+        // [N, Q·heads, S]
+        let scores = queries
+            .reshape([n, q * heads, k])
+            .bmm(&keys.transpose(1, 2))
+            * (1.0 / (k as f64).sqrt());
+        let vis = visible
+            .unsqueeze(2)
+            .expand([n, q, heads, -1], false)
+            .reshape([n, q * heads, -1]);
+        let att = scores
+            .masked_fill(&vis.eq(0.0), -1e9)
+            .softmax(2, Kind::Float)
+            * &vis;
+        let heads_out = att.bmm(values).reshape([n * q, heads * self.value_size]);
+        self.epi_read_value
+            .forward(&self.epi_aggregate.forward(&heads_out))
+            .reshape([n, q, self.value_size])
     }
 
     /// Reference times r_i = refs_i / (H_e − i) over the episode's own length
@@ -361,12 +443,11 @@ impl Memory {
         if !self.cfg.hebbian {
             return;
         }
-        let (k, v) = (self.key_size, self.value_size);
         let chosen = self.consolidation_mask(state).unsqueeze(2); // [N, L, 1]
-        let keys = state.slots.narrow(2, k + v, k) * &chosen;
-        let values = state.slots.narrow(2, 2 * k + v, v);
+        let keys = &state.hebb_keys * &chosen;
+        let values = &state.hebb_values;
         let kt = keys.transpose(1, 2);
-        let corr = kt.bmm(&values); // [N, K, V]
+        let corr = kt.bmm(values); // [N, K, V]
         let reg = kt.bmm(&keys); // [N, K, K]
         let gate = (ending * state.len.gt(0.0).to_kind(Kind::Float)).reshape([-1, 1, 1]);
         let w = hebbian_update(
@@ -395,7 +476,7 @@ impl Memory {
 
     /// Episodic keys `[N, L, K]` and the filled mask `[N, L]` of a state.
     pub fn episodic_keys(&self, state: &MemoryState) -> (Tensor, Tensor) {
-        (state.slots.narrow(2, 0, self.key_size), self.filled(state))
+        (state.epi_keys.shallow_clone(), self.filled(state))
     }
 
     /// Slots per episode.

@@ -44,6 +44,13 @@ use encoder::Encoder;
 use memory::Memory;
 use policy::ActorCritic;
 
+/// Optimiser group of the actor-critic heads (trained by PPO).
+pub const GROUP_POLICY: usize = 0;
+/// Optimiser group of the encoder, BRIM levels and memory networks.
+pub const GROUP_MODEL: usize = 1;
+/// Optimiser group of the Hebbian meta-parameters A and B.
+pub const GROUP_HEBB_META: usize = 2;
+
 /// Inputs of `T` consecutive steps of `N` env slots.
 #[derive(Debug)]
 pub struct SequenceInputs {
@@ -97,6 +104,20 @@ pub struct SequenceOutput {
     pub controller_out: Option<Tensor>,
     /// `[T, N, 16]` combined memory readouts m_t.
     pub memory_read: Option<Tensor>,
+    /// What each step wrote into and would query the episodic memory with
+    /// (for the memory-retrieval loss).
+    pub memory_events: Option<MemoryEvents>,
+}
+
+/// Per-step episodic memory events of a forward pass.
+#[derive(Debug)]
+pub struct MemoryEvents {
+    /// `[T, N, K]` write keys.
+    pub keys: Tensor,
+    /// `[T, N, heads, K]` read queries.
+    pub queries: Tensor,
+    /// `[T, N, V]` encoded written values.
+    pub values: Tensor,
 }
 
 /// What `act` returns for each env slot.
@@ -164,7 +185,8 @@ fn previous_states(initial: &Tensor, after: &[Tensor], keep_task: &Tensor) -> Te
 impl Model {
     /// Builds every module under `path` (weights come from the VarStore's
     /// initialisers: seed libtorch first for a deterministic init).
-    pub fn new(path: nn::Path, cfg: &ModelConfig) -> Model {
+    pub fn new(root: nn::Path, cfg: &ModelConfig) -> Model {
+        let path = root.set_group(GROUP_MODEL);
         let brim = cfg.brim.as_ref();
         let latent2 = 2 * cfg.encoder.latent;
         let mem_out = cfg
@@ -208,7 +230,7 @@ impl Model {
                 .memory
                 .as_ref()
                 .map(|_| Memory::new(&path / "memory", cfg)),
-            policy: ActorCritic::new(&path / "policy", cfg),
+            policy: ActorCritic::new((&root / "policy").set_group(GROUP_POLICY), cfg),
             cfg: cfg.clone(),
         }
     }
@@ -216,6 +238,26 @@ impl Model {
     /// The config the model was built from.
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
+    }
+
+    /// Newness α of each env's next observation: the distance of the memory
+    /// key of `(next_obs [N, 148], belief [N, 2·latent])` to its `k`-th nearest
+    /// key in the env's current episodic memory (0 for an empty memory or a
+    /// model without memory). Call after `act`, with the belief it returned.
+    pub fn newness(
+        &self,
+        state: &RecurrentState,
+        next_obs: &Tensor,
+        belief: &Tensor,
+        k: i64,
+    ) -> Tensor {
+        tch::no_grad(|| match (&self.memory, &state.memory) {
+            (Some(mem), Some(ms)) => {
+                let (keys, filled) = mem.episodic_keys(ms);
+                memory::kth_nearest_distance(&keys, &filled, &mem.episodic_key(next_obs, belief), k)
+            }
+            _ => Tensor::zeros([next_obs.size()[0]], (Kind::Float, next_obs.device())),
+        })
     }
 
     /// A fresh state for `n` env slots.
@@ -248,6 +290,17 @@ impl Model {
         &self,
         inputs: &SequenceInputs,
         state: &RecurrentState,
+    ) -> (SequenceOutput, RecurrentState) {
+        self.forward_impl(inputs, state, false)
+    }
+
+    /// `forward`; with `exclusive`, memory tensors of `state` are updated in
+    /// place (only `act` does this: under no-grad, on a state it replaces).
+    fn forward_impl(
+        &self,
+        inputs: &SequenceInputs,
+        state: &RecurrentState,
+        exclusive: bool,
     ) -> (SequenceOutput, RecurrentState) {
         let size = inputs.images.size();
         let (t_len, n) = (size[0], size[1]);
@@ -340,6 +393,7 @@ impl Model {
         // Level 3: the controller with the memory.
         let mut controller_out = None;
         let mut memory_read = None;
+        let mut memory_events = None;
         if let (Some(level), Some(h0)) = (&self.controller, &state.controller) {
             let belief = belief.as_ref().expect("BRIM models are VAEs");
             let emb = level.embedding.forward(&obs, &prev_a, &rew);
@@ -347,7 +401,10 @@ impl Model {
             let td = prev_h2.as_ref().and_then(|low| level.top_down_input(low));
             let queries = self.memory.as_ref().map(|mem| mem.queries(&obs, belief));
             let mut mem_state = state.memory.as_ref().map(|ms| memory::MemoryState {
-                slots: ms.slots.shallow_clone(),
+                epi_keys: ms.epi_keys.shallow_clone(),
+                epi_values: ms.epi_values.shallow_clone(),
+                hebb_keys: ms.hebb_keys.shallow_clone(),
+                hebb_values: ms.hebb_values.shallow_clone(),
                 refs: ms.refs.shallow_clone(),
                 len: ms.len.shallow_clone(),
                 hebb: ms.hebb.shallow_clone(),
@@ -356,6 +413,7 @@ impl Model {
             let mut h3 = h0.shallow_clone();
             let mut outs = Vec::with_capacity(t_len as usize);
             let mut reads = Vec::with_capacity(t_len as usize);
+            let mut written = Vec::with_capacity(t_len as usize);
             for t in 0..t_len {
                 let ti = t as usize;
                 if task_flags[ti] {
@@ -373,7 +431,7 @@ impl Model {
                         ms.reset_task(&keep_task.get(t));
                     }
                     let q_t = q.step(t, n);
-                    let read = mem.read(ms, &q_t, &h3);
+                    let read = mem.read(ms, &q_t, &h3, exclusive);
                     x1 = Tensor::cat(&[x1, read.combined.shallow_clone()], 1);
                     reads.push(read.combined);
                 }
@@ -383,13 +441,21 @@ impl Model {
                 let o3 = level.output(&h3);
                 if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), &queries)
                 {
-                    mem.write(ms, &q.step(t, n), &o3);
+                    written.push(mem.write(ms, &q.step(t, n), &o3, exclusive));
                 }
                 outs.push(o3);
             }
             new_state.controller = Some(h3);
             new_state.memory = mem_state;
             controller_out = Some(Tensor::cat(&outs, 0));
+            if let Some(q) = &queries {
+                let k = q.epi_key.size()[1];
+                memory_events = Some(MemoryEvents {
+                    keys: q.epi_key.reshape([t_len, n, k]),
+                    queries: q.epi_query.reshape([t_len, n, -1, k]),
+                    values: Tensor::cat(&written, 0).reshape([t_len, n, -1]),
+                });
+            }
             if !reads.is_empty() {
                 memory_read = Some(Tensor::cat(&reads, 0));
             }
@@ -414,6 +480,7 @@ impl Model {
             value_predictor_out: value_predictor_out.map(seq),
             controller_out: controller_out.map(seq),
             memory_read: memory_read.map(seq),
+            memory_events,
         };
         (output, new_state)
     }
@@ -458,7 +525,9 @@ impl Model {
         greedy: bool,
     ) -> ActOutput {
         tch::no_grad(|| {
-            let (output, new_state) = self.forward(inputs, state);
+            // The state's memory tensors are updated in place: they belong to
+            // `state`, which is replaced by the result right after.
+            let (output, new_state) = self.forward_impl(inputs, state, true);
             *state = new_state;
             let logits = output.logits.get(0); // [N, 7]
             let actions = if greedy {

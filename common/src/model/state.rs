@@ -118,7 +118,16 @@ impl RecurrentState {
                 .flatten(),
         );
         if let Some(m) = &self.memory {
-            out.extend([&m.slots, &m.refs, &m.len, &m.hebb, &m.hebb_written]);
+            out.extend([
+                &m.epi_keys,
+                &m.epi_values,
+                &m.hebb_keys,
+                &m.hebb_values,
+                &m.refs,
+                &m.len,
+                &m.hebb,
+                &m.hebb_written,
+            ]);
         }
         out
     }

@@ -125,7 +125,8 @@ fn every_preset_produces_the_documented_shapes() {
             "{name}"
         );
         if let Some(m) = &next.memory {
-            assert_eq!(m.slots.size(), [3, 20, 2 * 48 + 2 * 16], "{name}");
+            assert_eq!(m.epi_keys.size(), [3, 20, 48], "{name}");
+            assert_eq!(m.epi_values.size(), [3, 20, 16], "{name}");
             // 6 steps written for envs 0 and 2, 3 for env 1 (its episode restarted at t = 3).
             assert_eq!(
                 Vec::<f32>::try_from(&m.len).expect("len"),
@@ -234,7 +235,7 @@ fn per_env_resets_touch_only_masked_envs() {
         }
         if let Some(m) = &s.memory {
             v.extend([
-                sum(&m.slots.get(i)),
+                sum(&m.epi_keys.get(i)) + sum(&m.epi_values.get(i)) + sum(&m.hebb_keys.get(i)),
                 sum(&m.refs.get(i)),
                 sum(&m.len.get(i)),
             ]);

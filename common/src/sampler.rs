@@ -1,0 +1,337 @@
+//! Batched acting: `N` env slots, each playing meta-RL tasks, stepped
+//! together through one `Model::act` call per step; finished tasks come out
+//! as whole-task trajectories. Actors and the learner's in-process trainer
+//! both use it, so both produce exactly the same data.
+//!
+//! Weights change only between rounds (`run_round`): inside a round no slot
+//! starts a task it cannot finish with the weights it started with, so every
+//! trajectory is acted by one policy version from start to end.
+
+use tch::{Device, Kind, Tensor};
+
+use crate::minigrid::{Action, EnvSpec, MetaTask, IMAGE_LEN};
+use crate::model::{Model, RecurrentState, SequenceInputs, OBS_DIM};
+use crate::rollout::{PolicyVersion, TaskTrajectory};
+
+/// Where task seeds come from: `start, start + stride, …` (training and
+/// evaluation streams are disjoint by construction of their starts).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SeedStream {
+    /// Next seed.
+    pub next: u64,
+    /// Increment.
+    pub stride: u64,
+}
+
+impl SeedStream {
+    /// Training seeds of process `rank` among `ranks`: every seed below
+    /// [`EVAL_SEED_BASE`] that is `rank` mod `ranks`.
+    pub fn training(rank: u64, ranks: u64) -> SeedStream {
+        SeedStream {
+            next: rank,
+            stride: ranks.max(1),
+        }
+    }
+
+    /// Held-out evaluation seeds starting at `EVAL_SEED_BASE + offset`.
+    pub fn evaluation(offset: u64) -> SeedStream {
+        SeedStream {
+            next: EVAL_SEED_BASE + offset,
+            stride: 1,
+        }
+    }
+
+    fn take(&mut self) -> u64 {
+        let s = self.next;
+        self.next = self.next.wrapping_add(self.stride);
+        s
+    }
+}
+
+/// Seeds at or above this are never used for training.
+pub const EVAL_SEED_BASE: u64 = 1 << 48;
+
+/// A task being recorded in one slot.
+#[derive(Debug)]
+struct Recording {
+    traj: TaskTrajectory,
+    prev_action: i64,
+    prev_reward: f32,
+    episode_start: bool,
+    task_start: bool,
+}
+
+/// Per-episode extrinsic returns and successes of one finished task.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskSummary {
+    /// Return of each episode.
+    pub returns: Vec<f64>,
+    /// Whether each episode reached its goal.
+    pub successes: Vec<bool>,
+}
+
+impl TaskSummary {
+    /// Summary of a recorded trajectory.
+    pub fn of(traj: &TaskTrajectory) -> TaskSummary {
+        let mut returns = Vec::new();
+        let mut successes = Vec::new();
+        for (t, &r) in traj.rewards.iter().enumerate() {
+            if traj.episode_start[t] {
+                returns.push(0.0);
+                successes.push(false);
+            }
+            if let (Some(ret), Some(ok)) = (returns.last_mut(), successes.last_mut()) {
+                *ret += f64::from(r);
+                *ok |= r > 0.0;
+            }
+        }
+        TaskSummary { returns, successes }
+    }
+}
+
+/// `N` env slots stepped together.
+pub struct Sampler {
+    spec: EnvSpec,
+    tasks: Vec<MetaTask>,
+    recordings: Vec<Option<Recording>>,
+    state: RecurrentState,
+    seeds: SeedStream,
+    device: Device,
+    /// Nearest-key rank of the newness measure α.
+    pub newness_k: i64,
+    /// Take argmax actions instead of sampling.
+    pub greedy: bool,
+    latent: i64,
+}
+
+impl Sampler {
+    /// `num_envs` slots of `spec` tasks of `episodes` episodes, seeds from `seeds`.
+    pub fn new(
+        model: &Model,
+        spec: EnvSpec,
+        episodes: usize,
+        num_envs: usize,
+        seeds: SeedStream,
+        device: Device,
+    ) -> Sampler {
+        Sampler {
+            spec,
+            tasks: (0..num_envs)
+                .map(|_| MetaTask::new(spec, episodes))
+                .collect(),
+            recordings: (0..num_envs).map(|_| None).collect(),
+            state: model.initial_state(num_envs as i64, device),
+            seeds,
+            device,
+            newness_k: 1,
+            greedy: false,
+            latent: model.config().encoder.latent,
+        }
+    }
+
+    /// Slots.
+    pub fn num_envs(&self) -> usize {
+        self.tasks.len()
+    }
+
+    /// The seed stream's position (for checkpoints).
+    pub fn seeds(&self) -> SeedStream {
+        self.seeds
+    }
+
+    /// Restores the seed stream's position.
+    pub fn set_seeds(&mut self, seeds: SeedStream) {
+        self.seeds = seeds;
+    }
+
+    /// Drops every task in progress (e.g. after a disconnect); the next round
+    /// starts fresh tasks.
+    pub fn abandon(&mut self) {
+        self.recordings.iter_mut().for_each(|r| *r = None);
+    }
+
+    fn start_task(&mut self, slot: usize, version: PolicyVersion) {
+        let seed = self.seeds.take();
+        self.tasks[slot].reset_task(seed);
+        let episodes = self.tasks[slot].episodes_per_task() as u32;
+        self.recordings[slot] = Some(Recording {
+            traj: TaskTrajectory {
+                env_id: self.spec.id.to_owned(),
+                seed,
+                episodes,
+                images: Vec::new(),
+                actions: Vec::new(),
+                rewards: Vec::new(),
+                episode_start: Vec::new(),
+                terminal_images: Vec::new(),
+                behaviour_log_probs: Vec::new(),
+                behaviour_values: Vec::new(),
+                latent_noise: Vec::new(),
+                newness: Vec::new(),
+                policy_version: version,
+            },
+            prev_action: 0,
+            prev_reward: 0.0,
+            episode_start: true,
+            task_start: true,
+        });
+    }
+
+    /// Plays until `n_tasks` tasks have finished with `model` (version
+    /// `version`), handing each to `on_task` as it finishes. Slots start new
+    /// tasks only while fewer than `n_tasks` have been started in this round.
+    pub fn run_round(
+        &mut self,
+        model: &Model,
+        version: PolicyVersion,
+        n_tasks: usize,
+        mut on_task: impl FnMut(TaskTrajectory),
+    ) -> usize {
+        let n = self.num_envs();
+        let mut started = 0;
+        let mut finished = 0;
+        let mut frames = 0;
+        for slot in 0..n {
+            if started < n_tasks {
+                self.start_task(slot, version);
+                started += 1;
+            }
+        }
+        let opts = (Kind::Float, self.device);
+        let mut images = vec![0f32; n * IMAGE_LEN];
+        let mut prev_actions = vec![0i64; n];
+        let mut rewards = vec![0f32; n];
+        let mut episode_start = vec![0f32; n];
+        let mut task_start = vec![0f32; n];
+        let mut next_obs = vec![0f32; n * OBS_DIM as usize];
+        while finished < n_tasks {
+            for (slot, rec) in self.recordings.iter().enumerate() {
+                let obs = &self.tasks[slot].observation().image;
+                for (dst, &src) in images[slot * IMAGE_LEN..(slot + 1) * IMAGE_LEN]
+                    .iter_mut()
+                    .zip(obs.iter())
+                {
+                    *dst = f32::from(src);
+                }
+                let (a, r, e, s) = rec.as_ref().map_or((0, 0.0, 1.0, 1.0), |rec| {
+                    (
+                        rec.prev_action,
+                        rec.prev_reward,
+                        f32::from(u8::from(rec.episode_start)),
+                        f32::from(u8::from(rec.task_start)),
+                    )
+                });
+                prev_actions[slot] = a;
+                rewards[slot] = r;
+                episode_start[slot] = e;
+                task_start[slot] = s;
+            }
+            let noise = Tensor::randn([1, n as i64, self.latent], opts);
+            let inputs = SequenceInputs {
+                images: Tensor::from_slice(&images)
+                    .reshape([1, n as i64, IMAGE_LEN as i64])
+                    .to_device(self.device),
+                prev_actions: Tensor::from_slice(&prev_actions)
+                    .reshape([1, n as i64])
+                    .to_device(self.device),
+                rewards: Tensor::from_slice(&rewards)
+                    .reshape([1, n as i64])
+                    .to_device(self.device),
+                episode_start: Tensor::from_slice(&episode_start)
+                    .reshape([1, n as i64])
+                    .to_device(self.device),
+                task_start: Tensor::from_slice(&task_start)
+                    .reshape([1, n as i64])
+                    .to_device(self.device),
+                latent_noise: noise.shallow_clone(),
+            };
+            let out = model.act(&mut self.state, &inputs, self.greedy);
+            let actions =
+                Vec::<i64>::try_from(out.actions.to_device(Device::Cpu)).expect("actions");
+            let log_probs =
+                Vec::<f32>::try_from(out.log_probs.to_device(Device::Cpu)).expect("log-probs");
+            let values = Vec::<f32>::try_from(out.values.to_device(Device::Cpu)).expect("values");
+            let noise =
+                Vec::<f32>::try_from(noise.reshape([-1]).to_device(Device::Cpu)).expect("noise");
+            let mut ended = vec![false; n];
+            for slot in 0..n {
+                let Some(rec) = self.recordings[slot].as_mut() else {
+                    continue;
+                };
+                let action =
+                    Action::from_index(actions[slot] as usize).expect("policy samples 0..7");
+                let traj = &mut rec.traj;
+                traj.images
+                    .extend_from_slice(&self.tasks[slot].observation().image);
+                traj.actions.push(action as u8);
+                traj.episode_start.push(rec.episode_start);
+                traj.behaviour_log_probs.push(log_probs[slot]);
+                traj.behaviour_values.push(values[slot]);
+                let lat = self.latent as usize;
+                traj.latent_noise
+                    .extend_from_slice(&noise[slot * lat..(slot + 1) * lat]);
+                let step = self.tasks[slot].step(action);
+                frames += 1;
+                traj.rewards.push(step.reward as f32);
+                let next = if step.episode_end {
+                    traj.terminal_images
+                        .extend_from_slice(&self.tasks[slot].terminal_observation().image);
+                    self.tasks[slot].terminal_observation().image
+                } else {
+                    self.tasks[slot].observation().image
+                };
+                let dst = &mut next_obs[slot * OBS_DIM as usize..(slot + 1) * OBS_DIM as usize];
+                for (d, &s) in dst.iter_mut().zip(next.iter()) {
+                    *d = f32::from(s);
+                }
+                dst[IMAGE_LEN] = 0.0;
+                rec.prev_action = action as i64;
+                rec.prev_reward = step.reward as f32;
+                rec.episode_start = step.episode_end;
+                rec.task_start = false;
+                ended[slot] = step.task_end;
+            }
+            // Newness of the next observation against the memory as it is now.
+            if let Some(latent) = out.output.latent_mean.as_ref() {
+                let belief = Tensor::cat(
+                    &[
+                        latent.get(0),
+                        out.output.latent_logvar.as_ref().expect("logvar").get(0),
+                    ],
+                    1,
+                );
+                let next = Tensor::from_slice(&next_obs)
+                    .reshape([n as i64, OBS_DIM])
+                    .to_device(self.device);
+                let alpha = Vec::<f32>::try_from(
+                    model
+                        .newness(&self.state, &next, &belief, self.newness_k)
+                        .to_device(Device::Cpu),
+                )
+                .expect("newness");
+                for (slot, rec) in self.recordings.iter_mut().enumerate() {
+                    if let Some(rec) = rec.as_mut() {
+                        rec.traj.newness.push(alpha[slot]);
+                    }
+                }
+            } else {
+                for rec in self.recordings.iter_mut().flatten() {
+                    rec.traj.newness.push(0.0);
+                }
+            }
+            for (slot, &task_ended) in ended.iter().enumerate() {
+                if task_ended {
+                    if let Some(rec) = self.recordings[slot].take() {
+                        finished += 1;
+                        on_task(rec.traj);
+                    }
+                    if started < n_tasks {
+                        self.start_task(slot, version);
+                        started += 1;
+                    }
+                }
+            }
+        }
+        frames
+    }
+}

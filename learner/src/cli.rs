@@ -1,0 +1,182 @@
+//! The `learner` command line: parse, resolve the config, then run either the
+//! in-process trainer (`--in-process`: envs, model and updates in this one
+//! process) or the gRPC learner that actors connect to.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use tch::Device;
+
+use crate::config::TrainConfig;
+
+/// Command line of `learner`.
+#[derive(Parser, Debug)]
+#[command(
+    name = "learner",
+    version,
+    about = "BIMRL learner: trains BIMRL (or a baseline) on MiniGrid meta-RL tasks"
+)]
+pub struct Args {
+    /// Port of the gRPC service actors connect to.
+    #[arg(long, default_value_t = 50051)]
+    pub port: u16,
+    /// TOML file overriding configs/bimrl.toml (any subset of its fields).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Model variant: bimrl, bimrl-no-memory, bimrl-no-value-pred, bimrl-no-nstep,
+    /// varibad, rl2, varibad-bebold, hyperx.
+    #[arg(long)]
+    pub variant: Option<String>,
+    /// MiniGrid env id of the tasks (default from the config).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Run directory (config, metrics, checkpoints, plots).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Resume from the newest checkpoint in the run dir (starts fresh if none).
+    #[arg(long)]
+    pub resume: bool,
+    /// Training budget in frames (overrides the config).
+    #[arg(long)]
+    pub max_frames: Option<u64>,
+    /// Port of the Prometheus metrics endpoint.
+    #[arg(long)]
+    pub metrics_port: Option<u16>,
+    /// Shared secret actors must present (also BIMRL_AUTH_TOKEN).
+    #[arg(long, env = "BIMRL_AUTH_TOKEN", hide_env_values = true)]
+    pub auth_token: Option<String>,
+    /// TLS certificate (PEM) of the gRPC service.
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS private key (PEM).
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Drop trajectories acted by weights more than K versions old.
+    #[arg(long, default_value_t = 4)]
+    pub max_policy_lag: u64,
+    /// Device: cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Train in this process, without actors or network.
+    #[arg(long)]
+    pub in_process: bool,
+    /// Print the model's module tree with parameter counts and exit.
+    #[arg(long)]
+    pub describe: bool,
+}
+
+/// Parses `cpu` / `cuda` / `cuda:N`.
+pub fn parse_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => {
+            if !tch::Cuda::is_available() {
+                bail!("--device cuda: no CUDA device is available to libtorch");
+            }
+            Ok(Device::Cuda(0))
+        }
+        other => match other.strip_prefix("cuda:").and_then(|i| i.parse().ok()) {
+            Some(i) if tch::Cuda::is_available() => Ok(Device::Cuda(i)),
+            Some(_) => bail!("--device {other}: no CUDA device is available to libtorch"),
+            None => bail!("unknown device {other:?}: use cpu, cuda or cuda:N"),
+        },
+    }
+}
+
+/// Defaults, variant preset, `--config` file, then the command-line overrides.
+pub fn resolve_config(args: &Args) -> Result<TrainConfig> {
+    let user = match &args.config {
+        Some(path) => Some(
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+        ),
+        None => None,
+    };
+    // The variant given on the command line wins over the file's.
+    let file_variant = user
+        .as_deref()
+        .and_then(|t| toml::from_str::<toml::Value>(t).ok())
+        .and_then(|v| v.get("run")?.get("variant")?.as_str().map(str::to_owned));
+    let variant = args
+        .variant
+        .clone()
+        .or(file_variant)
+        .unwrap_or_else(|| "bimrl".to_owned());
+    let mut overrides = String::new();
+    if let Some(env) = &args.env {
+        overrides.push_str(&format!("[run]\nenv_id = {env:?}\n"));
+    }
+    if let Some(frames) = args.max_frames {
+        overrides.push_str(if overrides.is_empty() { "[run]\n" } else { "" });
+        overrides.push_str(&format!("total_frames = {frames}\n"));
+    }
+    let mut merged = user.unwrap_or_default();
+    merged.push('\n');
+    let mut cfg =
+        TrainConfig::resolve(&variant, Some(&merged)).context("resolving the training config")?;
+    if !overrides.is_empty() {
+        let mut value: toml::Value = toml::from_str(&cfg.to_toml()).context("config to TOML")?;
+        let over: toml::Value = toml::from_str(&overrides).context("command-line overrides")?;
+        if let (Some(run), Some(o)) = (
+            value.get_mut("run").and_then(|r| r.as_table_mut()),
+            over.get("run").and_then(|r| r.as_table()),
+        ) {
+            for (k, v) in o {
+                run.insert(k.clone(), v.clone());
+            }
+        }
+        cfg = value
+            .try_into()
+            .context("applying command-line overrides")?;
+        cfg.validate()?;
+    }
+    Ok(cfg)
+}
+
+/// Runs the learner.
+pub fn run(args: Args) -> Result<()> {
+    let cfg = resolve_config(&args)?;
+    let device = parse_device(&args.device)?;
+    if args.describe {
+        let agent = common::model::Agent::new(&cfg.model_config()?, device, cfg.run.seed);
+        print!("{}", agent.describe());
+        return Ok(());
+    }
+    let run_dir = args
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| crate::trainer::default_run_dir(&cfg));
+    if args.in_process {
+        println!(
+            "training {} on {} in-process for {} frames ({} tasks of {} episodes per update), run dir {}",
+            cfg.run.variant,
+            cfg.run.env_id,
+            cfg.run.total_frames,
+            cfg.sampler.tasks_per_update,
+            cfg.run.episodes_per_task,
+            run_dir.display()
+        );
+        let summary =
+            crate::trainer::train_in_process(cfg, &run_dir, device, |line| println!("{line}"))?;
+        if let Some(last) = summary.curve.last() {
+            let rets: Vec<String> = last
+                .eval
+                .returns
+                .iter()
+                .map(|r| format!("{r:.3}"))
+                .collect();
+            println!(
+                "done: {} frames, {} updates in {:.0} s; held-out return per episode [{}]",
+                summary.frames,
+                summary.updates,
+                summary.seconds,
+                rets.join(", ")
+            );
+        }
+        return Ok(());
+    }
+    bail!(
+        "distributed mode (learner --port {}) is not available in this build; use --in-process",
+        args.port
+    )
+}

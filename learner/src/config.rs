@@ -1,0 +1,451 @@
+//! `TrainConfig`: every training hyperparameter, documented with its meaning
+//! and units. Defaults come from the checked-in `configs/bimrl.toml` (compiled
+//! in), presets per variant override a few fields, a user TOML overrides any
+//! field, and `validate()` checks everything once. The resolved config is
+//! saved with each run and in every checkpoint.
+
+use common::model::{ExplorationBonus, ModelConfig};
+use serde::{Deserialize, Serialize};
+
+/// The checked-in defaults.
+pub const DEFAULT_TOML: &str = include_str!("../../configs/bimrl.toml");
+
+/// Run-level settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// MiniGrid env id of the tasks.
+    pub env_id: String,
+    /// Model preset (`bimrl`, `rl2`, …; see `common::model::PRESETS`).
+    pub variant: String,
+    /// Seed of weight initialisation, sampling and subsampling.
+    pub seed: i64,
+    /// Training budget in env frames (steps).
+    pub total_frames: u64,
+    /// Episodes per task (the same layout each episode).
+    pub episodes_per_task: usize,
+    /// libtorch intra-op threads of this process.
+    pub threads: i32,
+}
+
+/// Data collection and batching.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SamplerConfig {
+    /// Env slots stepped in one batched forward (in-process trainer).
+    pub num_envs: usize,
+    /// Complete tasks per PPO update.
+    pub tasks_per_update: usize,
+    /// k of the k-th nearest memory key in the newness measure α.
+    pub newness_k: i64,
+}
+
+/// PPO over whole tasks.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Discount γ.
+    pub gamma: f64,
+    /// GAE λ.
+    pub gae_lambda: f64,
+    /// Ratio clip ε.
+    pub clip: f64,
+    /// Value clip (around the behaviour value).
+    pub value_clip: f64,
+    /// Value-loss coefficient.
+    pub value_coef: f64,
+    /// Entropy-bonus coefficient.
+    pub entropy_coef: f64,
+    /// Passes over each batch.
+    pub epochs: usize,
+    /// Minibatches of whole tasks per epoch.
+    pub minibatches: usize,
+    /// Gradient-norm clip (L2 norm over all parameters of an optimiser).
+    pub max_grad_norm: f64,
+    /// Normalise advantages per minibatch.
+    pub normalize_advantages: bool,
+    /// Truncated BPTT length in steps (0 = full BPTT over the whole task).
+    pub tbptt: usize,
+}
+
+/// Optimisers and schedules.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    /// Adam learning rate of the actor-critic.
+    pub lr_policy: f64,
+    /// Adam learning rate of encoder, BRIM levels, memory and decoders.
+    pub lr_model: f64,
+    /// Adam learning rate of the Hebbian meta-parameters A, B.
+    pub lr_hebb: f64,
+    /// Adam ε (libtorch's default is 1e-8; spelled out).
+    pub adam_eps: f64,
+    /// Adam β₁.
+    pub adam_beta1: f64,
+    /// Adam β₂.
+    pub adam_beta2: f64,
+    /// Anneal policy and model learning rates linearly to 0 over the budget.
+    pub anneal_lr: bool,
+    /// StepLR period of the Hebbian learning rate, in updates.
+    pub hebb_lr_step: usize,
+    /// StepLR factor.
+    pub hebb_lr_gamma: f64,
+}
+
+/// The ELBO of the task-inference VAE.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ElboConfig {
+    /// Weight of the ELBO in the joint loss.
+    pub coef: f64,
+    /// Weight of the KL term.
+    pub kl_weight: f64,
+    /// KL to N(0, I) instead of to the previous posterior.
+    pub kl_to_prior: bool,
+    /// Latent (ELBO) times sampled per task.
+    pub elbo_times: usize,
+    /// Decode times per latent time, drawn from the whole task (H+).
+    pub decode_times: usize,
+    /// Weight of horizon i+1 relative to horizon i (n-step predictions).
+    pub horizon_discount: f64,
+    /// Weights of the state, reward and action terms.
+    pub state_coef: f64,
+    /// Reward (success) term weight.
+    pub reward_coef: f64,
+    /// Action (inverse dynamics) term weight.
+    pub action_coef: f64,
+    /// Complete tasks kept for VAE batches.
+    pub buffer_tasks: usize,
+    /// Buffer tasks added to each minibatch's ELBO (0 = the minibatch only).
+    pub buffer_tasks_per_minibatch: usize,
+}
+
+/// Level-2 n-step value prediction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ValueTarget {
+    /// k-step TD return with the current critic (the paper).
+    KStepTd,
+    /// GAE-λ returns (the authors' code).
+    Gae,
+}
+
+/// The value-prediction loss.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ValuePredictionConfig {
+    /// Weight in the joint loss.
+    pub coef: f64,
+    /// k of the k-step TD target.
+    pub k: usize,
+    /// Target kind.
+    pub target: ValueTarget,
+    /// Source times sampled per task.
+    pub times: usize,
+    /// Prediction times per source time.
+    pub decode_times: usize,
+}
+
+/// Rewards the policy is trained on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConfig {
+    /// Extrinsic reward multiplier c_ext.
+    pub extrinsic_scale: f64,
+    /// β of the memory-curiosity bonus β·α·(λ_s e_s + λ_a e_a + λ_r e_r).
+    pub curiosity_beta: f64,
+    /// λ_s (state prediction error).
+    pub lambda_state: f64,
+    /// λ_a (action prediction error).
+    pub lambda_action: f64,
+    /// λ_r (reward prediction error).
+    pub lambda_reward: f64,
+    /// BeBold bonus scale.
+    pub bebold_scale: f64,
+    /// HyperX: initial weight of the hyper-state RND bonus.
+    pub hyperx_rnd_weight: f64,
+    /// HyperX: initial weight of the VAE reconstruction-error bonus.
+    pub hyperx_vae_weight: f64,
+    /// HyperX: fraction of the budget over which both weights anneal to 0.
+    pub hyperx_anneal_fraction: f64,
+}
+
+/// Memory losses.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MemoryLossConfig {
+    /// Memory-retrieval loss coefficient (0 = off).
+    pub retrieval_coef: f64,
+    /// Events read back per task.
+    pub retrieval_events: usize,
+    /// L2 penalty on the Hebbian meta-parameters: coef·(‖A‖ + ‖B‖).
+    pub hebb_l2: f64,
+}
+
+/// Evaluation on held-out seeds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Evaluate every this many updates (0 = never during training).
+    pub every_updates: usize,
+    /// Tasks per evaluation.
+    pub tasks: usize,
+    /// Argmax actions (otherwise sampled).
+    pub greedy: bool,
+}
+
+/// Everything.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Run.
+    pub run: RunConfig,
+    /// Sampler.
+    pub sampler: SamplerConfig,
+    /// PPO.
+    pub ppo: PpoConfig,
+    /// Optimisers.
+    pub optim: OptimConfig,
+    /// ELBO.
+    pub elbo: ElboConfig,
+    /// Level-2 value prediction.
+    pub value_prediction: ValuePredictionConfig,
+    /// Rewards.
+    pub reward: RewardConfig,
+    /// Memory losses.
+    pub memory_loss: MemoryLossConfig,
+    /// Evaluation.
+    pub eval: EvalConfig,
+}
+
+/// A config that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainConfigError {
+    /// Bad TOML.
+    #[error("cannot parse training config: {0}")]
+    Parse(String),
+    /// A field out of range.
+    #[error("invalid training config: {field} = {value}: {why}")]
+    Invalid {
+        /// Dotted field name.
+        field: &'static str,
+        /// Its value.
+        value: String,
+        /// What is allowed.
+        why: &'static str,
+    },
+    /// The env id is unknown.
+    #[error(transparent)]
+    Env(#[from] common::minigrid::UnknownEnv),
+    /// The model preset is bad.
+    #[error(transparent)]
+    Model(#[from] common::model::ConfigError),
+}
+
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(existing) => merge(existing, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (b, o) => *b = o,
+    }
+}
+
+impl TrainConfig {
+    /// The checked-in defaults for `variant` (with its preset overrides).
+    pub fn for_variant(variant: &str) -> Result<TrainConfig, TrainConfigError> {
+        TrainConfig::resolve(variant, None)
+    }
+
+    /// Defaults, then the variant's preset, then `user_toml` on top.
+    pub fn resolve(
+        variant: &str,
+        user_toml: Option<&str>,
+    ) -> Result<TrainConfig, TrainConfigError> {
+        let mut value: toml::Value =
+            toml::from_str(DEFAULT_TOML).map_err(|e| TrainConfigError::Parse(e.to_string()))?;
+        merge(
+            &mut value,
+            toml::from_str(&variant_overrides(variant)?)
+                .map_err(|e| TrainConfigError::Parse(e.to_string()))?,
+        );
+        if let Some(text) = user_toml {
+            merge(
+                &mut value,
+                toml::from_str(text).map_err(|e| TrainConfigError::Parse(e.to_string()))?,
+            );
+        }
+        let cfg: TrainConfig = value
+            .try_into()
+            .map_err(|e: toml::de::Error| TrainConfigError::Parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// As TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("TrainConfig serialises")
+    }
+
+    /// The model config this run trains.
+    pub fn model_config(&self) -> Result<ModelConfig, TrainConfigError> {
+        let spec = common::minigrid::lookup(&self.run.env_id)?;
+        Ok(ModelConfig::preset(
+            &self.run.variant,
+            i64::from(spec.max_steps),
+        )?)
+    }
+
+    /// Checks every field once.
+    pub fn validate(&self) -> Result<(), TrainConfigError> {
+        fn bad(field: &'static str, value: impl ToString, why: &'static str) -> TrainConfigError {
+            TrainConfigError::Invalid {
+                field,
+                value: value.to_string(),
+                why,
+            }
+        }
+        common::minigrid::lookup(&self.run.env_id)?;
+        self.model_config()?;
+        if self.run.episodes_per_task == 0 {
+            return Err(bad("run.episodes_per_task", 0, "must be at least 1"));
+        }
+        if self.run.threads < 1 {
+            return Err(bad("run.threads", self.run.threads, "must be at least 1"));
+        }
+        if self.sampler.num_envs == 0 {
+            return Err(bad("sampler.num_envs", 0, "must be at least 1"));
+        }
+        if self.sampler.tasks_per_update == 0 {
+            return Err(bad("sampler.tasks_per_update", 0, "must be at least 1"));
+        }
+        if self.ppo.epochs == 0 {
+            return Err(bad("ppo.epochs", 0, "must be at least 1"));
+        }
+        if self.ppo.minibatches == 0 || self.ppo.minibatches > self.sampler.tasks_per_update {
+            return Err(bad(
+                "ppo.minibatches",
+                self.ppo.minibatches,
+                "must be in 1..=sampler.tasks_per_update",
+            ));
+        }
+        for (field, v) in [
+            ("ppo.gamma", self.ppo.gamma),
+            ("ppo.gae_lambda", self.ppo.gae_lambda),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(bad(field, v, "must be in [0, 1]"));
+            }
+        }
+        for (field, v) in [
+            ("ppo.clip", self.ppo.clip),
+            ("ppo.max_grad_norm", self.ppo.max_grad_norm),
+            ("optim.lr_policy", self.optim.lr_policy),
+            ("optim.lr_model", self.optim.lr_model),
+            ("optim.lr_hebb", self.optim.lr_hebb),
+            ("optim.adam_eps", self.optim.adam_eps),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(bad(field, v, "must be positive"));
+            }
+        }
+        if self.value_prediction.k == 0 {
+            return Err(bad("value_prediction.k", 0, "must be at least 1"));
+        }
+        if self.optim.hebb_lr_step == 0 {
+            return Err(bad("optim.hebb_lr_step", 0, "must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// Task horizon H+ of this run.
+    pub fn horizon(&self) -> usize {
+        let spec = common::minigrid::lookup(&self.run.env_id).expect("validated env id");
+        self.run.episodes_per_task * spec.max_steps as usize
+    }
+
+    /// Updates the frame budget allows (at least 1).
+    pub fn total_updates(&self) -> u64 {
+        let per_update = (self.sampler.tasks_per_update * self.horizon()) as u64;
+        (self.run.total_frames / per_update.max(1)).max(1)
+    }
+
+    /// The exploration bonus of this run's model.
+    pub fn exploration(&self) -> ExplorationBonus {
+        self.model_config()
+            .map_or(ExplorationBonus::None, |m| m.exploration)
+    }
+}
+
+/// Per-variant changes to the defaults (the baselines' own hyperparameters,
+/// bimrl-spec.md §7 and §9).
+fn variant_overrides(variant: &str) -> Result<String, TrainConfigError> {
+    let text = match variant {
+        "bimrl" | "bimrl-no-value-pred" | "bimrl-no-nstep" => "",
+        "bimrl-no-memory" => "[memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[reward]\ncuriosity_beta = 0.0\n",
+        "varibad" | "hyperx" => {
+            "[reward]\nextrinsic_scale = 1.0\ncuriosity_beta = 0.0\n[ppo]\nentropy_coef = 0.1\n[elbo]\nkl_weight = 1.0\n\
+             [memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
+        }
+        "varibad-bebold" => {
+            "[reward]\nextrinsic_scale = 100.0\ncuriosity_beta = 0.0\n[ppo]\nentropy_coef = 0.1\n[elbo]\nkl_weight = 1.0\n\
+             [memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
+        }
+        "rl2" => {
+            "[reward]\nextrinsic_scale = 1.0\ncuriosity_beta = 0.0\n[elbo]\ncoef = 0.0\n[memory_loss]\n\
+             retrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
+        }
+        other => return Err(TrainConfigError::Model(common::model::ConfigError::UnknownPreset(other.to_owned()))),
+    };
+    Ok(format!("[run]\nvariant = \"{variant}\"\n{text}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_variant_resolves() {
+        for v in common::model::PRESETS {
+            let cfg = TrainConfig::for_variant(v).expect(v);
+            assert_eq!(cfg.run.variant, v);
+            let back: TrainConfig = toml::from_str(&cfg.to_toml()).expect("round trip");
+            assert_eq!(back, cfg);
+        }
+    }
+
+    #[test]
+    fn user_overrides_and_bad_fields() {
+        let cfg = TrainConfig::resolve(
+            "rl2",
+            Some("[ppo]\nepochs = 3\n[run]\nenv_id = \"MiniGrid-Empty-5x5-v0\""),
+        )
+        .expect("ok");
+        assert_eq!(cfg.ppo.epochs, 3);
+        assert_eq!(cfg.horizon(), 400);
+        let err = TrainConfig::resolve("bimrl", Some("[ppo]\ngamma = 1.5"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("ppo.gamma"), "{err}");
+        let err = TrainConfig::resolve("bimrl", Some("[ppo]\nbogus = 1"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("bogus"), "{err}");
+        let err = TrainConfig::resolve("bimrl", Some("[run]\nenv_id = \"MiniGrid-X-v0\""))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("MiniGrid-X-v0") && err.contains("known ids"),
+            "{err}"
+        );
+        let err = TrainConfig::for_variant("nope").unwrap_err().to_string();
+        assert!(err.contains("nope"), "{err}");
+    }
+}

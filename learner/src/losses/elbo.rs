@@ -1,0 +1,172 @@
+//! The ELBO of the task-inference VAE with the paper's n-step factorisation:
+//! state, reward (success) and action (inverse dynamics) decoders predict
+//! 1 + n steps ahead from a latent time t and a decode time j anywhere in the
+//! task (H+), with horizon discount; plus KL(q_t ‖ q_{t−1}) (VariBAD,
+//! Zintgraf et al. 2020, https://arxiv.org/abs/1910.08348 eq. 5).
+
+use common::model::decoders::Decoders;
+use tch::{Kind, Reduction, Tensor};
+
+use super::masked_mean;
+
+/// KL(N(μ₁, σ₁²) ‖ N(μ₂, σ₂²)) summed over the last dimension.
+pub fn gaussian_kl(mu1: &Tensor, logvar1: &Tensor, mu2: &Tensor, logvar2: &Tensor) -> Tensor {
+    let kl = (logvar2 - logvar1) + (logvar1.exp() + (mu1 - mu2).square()) / logvar2.exp() - 1.0;
+    kl.sum_dim_intlist(-1, false, Kind::Float) * 0.5
+}
+
+/// Per-step KL of the posterior sequence `[T, B, d]` to the previous
+/// posterior (N(0, I) before the first step) or, with `to_prior`, to N(0, I).
+pub fn sequence_kl(mu: &Tensor, logvar: &Tensor, to_prior: bool) -> Tensor {
+    let zeros = mu.get(0).zeros_like().unsqueeze(0);
+    if to_prior {
+        let z = mu.zeros_like();
+        return gaussian_kl(mu, logvar, &z, &z);
+    }
+    let t = mu.size()[0];
+    let prev_mu = Tensor::cat(&[zeros.shallow_clone(), mu.narrow(0, 0, t - 1)], 0);
+    let prev_logvar = Tensor::cat(&[zeros, logvar.narrow(0, 0, t - 1)], 0);
+    gaussian_kl(mu, logvar, &prev_mu, &prev_logvar)
+}
+
+/// Decode pairs sampled over a flattened `[T·B]` time-major batch.
+pub struct DecodePairs {
+    /// `[P]` rows of the latent time t.
+    pub latent_rows: Tensor,
+    /// `[P, 1 + n]` rows of the decode times j, j+1, … (clamped inside the task).
+    pub rows: Tensor,
+    /// `[P, 1 + n]` 1 where j + i lies inside the task.
+    pub valid: Tensor,
+}
+
+/// Flattened `[T·B, …]` views of a batch the ELBO reads.
+pub struct ElboData<'a> {
+    /// `[T·B, d]` decoder latent (z ‖ o1).
+    pub latent: &'a Tensor,
+    /// `[T·B, 148]` observations acted on.
+    pub obs: &'a Tensor,
+    /// `[T·B, 148]` next observations.
+    pub next_obs: &'a Tensor,
+    /// `[T·B]` int64 actions.
+    pub actions: &'a Tensor,
+    /// `[T·B]` extrinsic rewards.
+    pub rewards: &'a Tensor,
+}
+
+/// The ELBO's terms (each already averaged).
+#[derive(Debug)]
+pub struct ElboTerms {
+    /// State-prediction MSE.
+    pub state: Tensor,
+    /// Success BCE.
+    pub reward: Tensor,
+    /// Action NLL.
+    pub action: Tensor,
+}
+
+fn horizon_weights(horizons: i64, discount: f64, like: &Tensor) -> Tensor {
+    let w: Vec<f32> = (0..horizons)
+        .map(|i| discount.powi(i as i32) as f32)
+        .collect();
+    Tensor::from_slice(&w).to_device(like.device()).unsqueeze(0)
+}
+
+/// Reconstruction terms over the sampled pairs (the caller adds the KL).
+pub fn reconstruction(
+    dec: &Decoders,
+    data: &ElboData,
+    pairs: &DecodePairs,
+    discount: f64,
+) -> ElboTerms {
+    let p = pairs.rows.size()[0];
+    let h = pairs.rows.size()[1];
+    let m = data.latent.index_select(0, &pairs.latent_rows);
+    let flat_rows = pairs.rows.reshape([-1]);
+    let gather = |x: &Tensor| x.index_select(0, &flat_rows);
+    let actions = gather(data.actions).reshape([p, h]);
+    let next = gather(data.next_obs).reshape([p, h, -1]);
+    let s_j = data.obs.index_select(0, &pairs.rows.select(1, 0));
+    let weights = horizon_weights(h, discount, &m) * &pairs.valid; // [P, H]
+    let mut terms = ElboTerms {
+        state: Tensor::zeros([], (Kind::Float, m.device())),
+        reward: Tensor::zeros([], (Kind::Float, m.device())),
+        action: Tensor::zeros([], (Kind::Float, m.device())),
+    };
+    if let Some(pred) = dec.predict_states(&m, &s_j, &actions) {
+        let err = (pred - &next).square().mean_dim(2, false, Kind::Float); // [P, H]
+        terms.state = (err * &weights).sum(Kind::Float) / p as f64;
+    }
+    if let Some(logits) = dec.predict_rewards(&m, &next, &actions) {
+        let success = gather(data.rewards)
+            .reshape([p, h])
+            .gt(0.0)
+            .to_kind(Kind::Float);
+        let bce = logits.binary_cross_entropy_with_logits::<Tensor>(
+            &success,
+            None,
+            None,
+            Reduction::None,
+        );
+        terms.reward = (bce * &weights).sum(Kind::Float) / p as f64;
+    }
+    let states = Tensor::cat(&[s_j.unsqueeze(1), next.shallow_clone()], 1); // [P, 1 + H, 148]
+    if let Some(logits) = dec.predict_actions(&m, &states) {
+        let nll = -logits
+            .log_softmax(-1, Kind::Float)
+            .gather(2, &actions.unsqueeze(2), false)
+            .squeeze_dim(2);
+        terms.action = (nll * &weights).sum(Kind::Float) / p as f64;
+    }
+    terms
+}
+
+/// KL term averaged over real steps (`valid [T, B]`).
+pub fn kl_term(mu: &Tensor, logvar: &Tensor, valid: &Tensor, to_prior: bool) -> Tensor {
+    masked_mean(&sequence_kl(mu, logvar, to_prior), valid)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gaussian_kl_by_hand() {
+        let t = |v: &[f32]| Tensor::from_slice(v).reshape([1, -1]);
+        // KL(N(0,1) ‖ N(0,1)) = 0.
+        assert!(
+            gaussian_kl(&t(&[0.0]), &t(&[0.0]), &t(&[0.0]), &t(&[0.0]))
+                .double_value(&[0])
+                .abs()
+                < 1e-7
+        );
+        // KL(N(1,1) ‖ N(0,1)) = 0.5.
+        assert!(
+            (gaussian_kl(&t(&[1.0]), &t(&[0.0]), &t(&[0.0]), &t(&[0.0])).double_value(&[0]) - 0.5)
+                .abs()
+                < 1e-6
+        );
+        // KL(N(0,e²) ‖ N(0,1)) with logvar 2: 0.5·(e² − 1 − 2) = 2.1945.
+        let got = gaussian_kl(&t(&[0.0]), &t(&[2.0]), &t(&[0.0]), &t(&[0.0])).double_value(&[0]);
+        assert!((got - 0.5 * (2f64.exp() - 3.0)).abs() < 1e-5, "{got}");
+        // KL(N(0,1) ‖ N(2, e⁰)) summed over 2 dims = 2·(0.5·4) = 4.
+        let got = gaussian_kl(
+            &t(&[0.0, 0.0]),
+            &t(&[0.0, 0.0]),
+            &t(&[2.0, 2.0]),
+            &t(&[0.0, 0.0]),
+        )
+        .double_value(&[0]);
+        assert!((got - 4.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn sequence_kl_uses_the_previous_posterior() {
+        // [T = 2, B = 1, d = 1]: μ = [1, 1], logvar 0: KL_0 = 0.5 (vs N(0,1)), KL_1 = 0.
+        let mu = Tensor::from_slice(&[1.0f32, 1.0]).reshape([2, 1, 1]);
+        let lv = mu.zeros_like();
+        let kl = Vec::<f32>::try_from(sequence_kl(&mu, &lv, false).reshape([-1])).expect("kl");
+        assert!((kl[0] - 0.5).abs() < 1e-6 && kl[1].abs() < 1e-6, "{kl:?}");
+        let kl = Vec::<f32>::try_from(sequence_kl(&mu, &lv, true).reshape([-1])).expect("kl");
+        assert!((kl[1] - 0.5).abs() < 1e-6);
+    }
+}

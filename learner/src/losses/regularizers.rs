@@ -1,0 +1,66 @@
+//! Memory losses: the memory-retrieval loss (events written with the same
+//! per-episode resets, read back with each event's own query, regressed on the
+//! stored value; the authors' `compute_memory_loss`) and the L2 penalty on the
+//! Hebbian meta-parameters.
+
+use common::model::memory::Memory;
+use common::model::MemoryEvents;
+use tch::{Kind, Tensor};
+
+/// coef·(‖A‖₂ + ‖B‖₂) (Frobenius norms).
+pub fn hebbian_l2(a: &Tensor, b: &Tensor, coef: f64) -> Tensor {
+    (a.square().sum(Kind::Float).sqrt() + b.square().sum(Kind::Float).sqrt()) * coef
+}
+
+/// Squared error between the memory's readout for `query_times [B, Q]`
+/// (int64 step indices) and the values those events stored, each query
+/// seeing the events of its own episode (`episode [T, B]` int64 ids, `valid
+/// [T, B]`), as at the episode's end.
+pub fn retrieval_loss(
+    memory: &Memory,
+    events: &MemoryEvents,
+    episode: &Tensor,
+    valid: &Tensor,
+    query_times: &Tensor,
+) -> Tensor {
+    // [B, T, …] layouts.
+    let keys = events.keys.transpose(0, 1);
+    let values = events.values.transpose(0, 1);
+    let queries = events.queries.transpose(0, 1);
+    let ep = episode.transpose(0, 1); // [B, T]
+    let ok = valid.transpose(0, 1);
+    let size = queries.size();
+    let (b, heads, k) = (size[0], size[2], size[3]);
+    let q = query_times.size()[1];
+    let qidx = query_times
+        .unsqueeze(2)
+        .unsqueeze(3)
+        .expand([b, q, heads, k], false);
+    let picked_queries = queries.gather(1, &qidx, false); // [B, Q, heads, K]
+    let v = values.size()[2];
+    let target = values
+        .gather(1, &query_times.unsqueeze(2).expand([b, q, v], false), false)
+        .detach();
+    let q_ep = ep.gather(1, query_times, false); // [B, Q]
+    let visible = q_ep
+        .unsqueeze(2)
+        .eq_tensor(&ep.unsqueeze(1))
+        .to_kind(Kind::Float)
+        * ok.unsqueeze(1); // [B, Q, T]
+    let q_ok = ok.gather(1, query_times, false); // [B, Q]
+    let pred = memory.retrieve(&picked_queries, &keys, &values, &visible);
+    let err = (pred - target).square().mean_dim(2, false, Kind::Float) * &q_ok;
+    err.sum(Kind::Float) / q_ok.sum(Kind::Float).clamp_min(1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hebbian_l2_by_hand() {
+        let a = Tensor::from_slice(&[3.0f32, 4.0]);
+        let b = Tensor::from_slice(&[0.0f32, 2.0]);
+        assert!((hebbian_l2(&a, &b, 0.5).double_value(&[]) - 3.5).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,217 @@
+//! Adam with parameter groups and checkpointable state, gradient-norm
+//! clipping, and the learning-rate schedules. Our own (a few tensor ops per
+//! parameter) because libtorch's optimiser state cannot be saved through tch,
+//! and a resumed run must continue exactly.
+//!
+//! Adam: Kingma & Ba 2015, https://arxiv.org/abs/1412.6980 (Algorithm 1).
+
+use std::collections::BTreeMap;
+
+use tch::{Kind, Tensor};
+
+/// One parameter with its moment estimates.
+#[derive(Debug)]
+struct Slot {
+    name: String,
+    param: Tensor,
+    group: usize,
+    m: Tensor,
+    v: Tensor,
+}
+
+/// Adam over named parameters split into groups with their own learning rates.
+#[derive(Debug)]
+pub struct Adam {
+    slots: Vec<Slot>,
+    lrs: BTreeMap<usize, f64>,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    step: i64,
+}
+
+impl Adam {
+    /// `params`: (name, tensor, group). Learning rates are set per group.
+    pub fn new(params: Vec<(String, Tensor, usize)>, beta1: f64, beta2: f64, eps: f64) -> Adam {
+        let slots = params
+            .into_iter()
+            .map(|(name, param, group)| Slot {
+                m: param.zeros_like().detach(),
+                v: param.zeros_like().detach(),
+                name,
+                param,
+                group,
+            })
+            .collect();
+        Adam {
+            slots,
+            lrs: BTreeMap::new(),
+            beta1,
+            beta2,
+            eps,
+            step: 0,
+        }
+    }
+
+    /// Sets a group's learning rate.
+    pub fn set_lr(&mut self, group: usize, lr: f64) {
+        self.lrs.insert(group, lr);
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> i64 {
+        self.step
+    }
+
+    /// Zeroes every gradient.
+    pub fn zero_grad(&mut self) {
+        for s in &mut self.slots {
+            let mut g = s.param.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+    }
+
+    /// Scales gradients so their global L2 norm is at most `max`; returns
+    /// the norm before clipping.
+    pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
+        tch::no_grad(|| {
+            let grads: Vec<Tensor> = self
+                .slots
+                .iter()
+                .map(|s| s.param.grad())
+                .filter(Tensor::defined)
+                .collect();
+            if grads.is_empty() {
+                return 0.0;
+            }
+            let sq: Vec<Tensor> = grads.iter().map(|g| g.square().sum(Kind::Float)).collect();
+            let norm = Tensor::stack(&sq, 0)
+                .sum(Kind::Float)
+                .sqrt()
+                .double_value(&[]);
+            if norm.is_finite() && norm > max {
+                let scale = max / (norm + 1e-6);
+                for mut g in grads {
+                    let _ = g.g_mul_scalar_(scale);
+                }
+            }
+            norm
+        })
+    }
+
+    /// One Adam step on every parameter with a gradient.
+    pub fn step(&mut self) {
+        self.step += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        tch::no_grad(|| {
+            for s in &mut self.slots {
+                let g = s.param.grad();
+                if !g.defined() {
+                    continue;
+                }
+                let lr = self.lrs.get(&s.group).copied().unwrap_or(0.0);
+                let _ = s.m.g_mul_scalar_(b1).g_add_(&(&g * (1.0 - b1)));
+                let _ = s.v.g_mul_scalar_(b2).g_add_(&(g.square() * (1.0 - b2)));
+                let denom = (&s.v / bc2).sqrt() + self.eps;
+                let update = (&s.m / bc1) / denom * lr;
+                let _ = s.param.g_sub_(&update);
+            }
+        });
+    }
+
+    /// The moment estimates and step count, for checkpoints.
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = vec![("step".to_owned(), Tensor::from_slice(&[self.step]))];
+        for s in &self.slots {
+            out.push((format!("m.{}", s.name), s.m.shallow_clone()));
+            out.push((format!("v.{}", s.name), s.v.shallow_clone()));
+        }
+        out
+    }
+
+    /// Restores what `state` saved; fails on missing or mis-shaped entries.
+    pub fn load_state(&mut self, saved: &BTreeMap<String, Tensor>) -> Result<(), String> {
+        let step = saved.get("step").ok_or("optimiser state has no step")?;
+        self.step = step.int64_value(&[0]);
+        tch::no_grad(|| {
+            for s in &mut self.slots {
+                for (prefix, dst) in [("m", &mut s.m), ("v", &mut s.v)] {
+                    let key = format!("{prefix}.{}", s.name);
+                    let src = saved
+                        .get(&key)
+                        .ok_or_else(|| format!("optimiser state lacks {key}"))?;
+                    if src.size() != dst.size() {
+                        return Err(format!(
+                            "optimiser state {key} has shape {:?}, expected {:?}",
+                            src.size(),
+                            dst.size()
+                        ));
+                    }
+                    dst.copy_(src);
+                }
+            }
+            Ok(())
+        })
+    }
+}
+
+/// Linear annealing factor `1 − update/total` (never below 0).
+pub fn linear_anneal(update: u64, total: u64) -> f64 {
+    (1.0 - update as f64 / total.max(1) as f64).max(0.0)
+}
+
+/// StepLR factor `gamma^(update / step)`.
+pub fn step_lr(update: u64, step: usize, gamma: f64) -> f64 {
+    gamma.powi((update / step.max(1) as u64) as i32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn adam_first_step_moves_by_lr_against_the_gradient() {
+        let p = Tensor::from_slice(&[1.0f32, -2.0]).set_requires_grad(true);
+        let mut opt = Adam::new(vec![("p".into(), p.shallow_clone(), 0)], 0.9, 0.999, 1e-8);
+        opt.set_lr(0, 0.1);
+        let loss = (&p * Tensor::from_slice(&[3.0f32, -0.5])).sum(Kind::Float);
+        loss.backward();
+        opt.step();
+        // m̂ = g, v̂ = g² → the step is lr·sign(g).
+        let v = Vec::<f32>::try_from(p.detach()).expect("p");
+        assert!(
+            (v[0] - 0.9).abs() < 1e-5 && (v[1] + 1.9).abs() < 1e-5,
+            "{v:?}"
+        );
+    }
+
+    #[test]
+    fn clipping_scales_to_the_norm() {
+        let p = Tensor::from_slice(&[0.0f32, 0.0]).set_requires_grad(true);
+        let mut opt = Adam::new(vec![("p".into(), p.shallow_clone(), 0)], 0.9, 0.999, 1e-8);
+        (&p * Tensor::from_slice(&[3.0f32, 4.0]))
+            .sum(Kind::Float)
+            .backward();
+        let norm = opt.clip_grad_norm(1.0);
+        assert!((norm - 5.0).abs() < 1e-5);
+        let g = Vec::<f32>::try_from(p.grad()).expect("grad");
+        assert!(
+            (g[0] - 0.6).abs() < 1e-4 && (g[1] - 0.8).abs() < 1e-4,
+            "{g:?}"
+        );
+    }
+
+    #[test]
+    fn schedules() {
+        assert_eq!(linear_anneal(0, 10), 1.0);
+        assert!((linear_anneal(5, 10) - 0.5).abs() < 1e-12);
+        assert_eq!(linear_anneal(20, 10), 0.0);
+        assert_eq!(step_lr(19, 20, 0.1), 1.0);
+        assert!((step_lr(20, 20, 0.1) - 0.1).abs() < 1e-12);
+        assert!((step_lr(45, 20, 0.1) - 0.01).abs() < 1e-12);
+    }
+}

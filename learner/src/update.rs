@@ -1,0 +1,736 @@
+//! One learner update on a batch of whole tasks: the rewards the policy is
+//! trained on (extrinsic × c_ext + the variant's bonus), GAE over each task,
+//! then epochs × minibatches of whole tasks, each recomputed from the task's
+//! start through the current weights (full BPTT, or truncated BPTT), with
+//! PPO + ELBO + level-2 value prediction + memory losses in one backward pass
+//! and three optimiser groups.
+//!
+//! Gradient separation (bimrl-spec.md D13) comes from the model's detaches:
+//! the encoder only gets ELBO gradients, the world model ELBO gradients
+//! through the decoders, the value predictor its own loss, and the
+//! controller, memory, Hebbian meta-parameters and actor-critic PPO's.
+
+use std::collections::BTreeMap;
+
+use common::minigrid::splitmix::SplitMix64;
+use common::model::decoders::Decoders;
+use common::model::{
+    action_log_probs, policy_entropy, Agent, ExplorationBonus, RecurrentState, SequenceInputs,
+    SequenceOutput, GROUP_HEBB_META, GROUP_MODEL, GROUP_POLICY, OBS_DIM,
+};
+use common::rollout::TaskTrajectory;
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::batch::{per_task_to_tensor, tensor_to_per_task, TaskBatch};
+use crate::buffer::TaskBuffer;
+use crate::config::{TrainConfig, ValueTarget};
+use crate::exploration::{bebold_bonus, first_visit, hyperx_weight, Rnd};
+use crate::losses::elbo::{kl_term, reconstruction, DecodePairs, ElboData};
+use crate::losses::gae::{gae, k_step_returns};
+use crate::losses::masked_mean;
+use crate::losses::ppo::{normalize, policy_loss, value_loss};
+use crate::losses::regularizers::{hebbian_l2, retrieval_loss};
+use crate::losses::value_prediction::value_prediction_loss;
+use crate::optim::{linear_anneal, step_lr, Adam};
+
+/// Losses and diagnostics of one update (means over its minibatches).
+pub type UpdateStats = BTreeMap<&'static str, f64>;
+
+/// The learner's trainable state: the agent, its training-only heads, the
+/// optimisers and the counters.
+pub struct Learner {
+    /// The resolved config.
+    pub cfg: TrainConfig,
+    /// Model and weights (what actors receive).
+    pub agent: Agent,
+    /// Decoder weights (never sent).
+    pub decoders_vs: nn::VarStore,
+    /// Decoders (absent for RL²).
+    pub decoders: Option<Decoders>,
+    /// RND networks (BeBold, HyperX).
+    pub rnd: Option<Rnd>,
+    /// Optimiser over the agent (groups: policy, model, Hebbian meta).
+    pub opt: Adam,
+    /// Optimiser over decoders and the RND predictor.
+    pub opt_heads: Adam,
+    /// Updates done.
+    pub updates: u64,
+    /// Frames consumed.
+    pub frames: u64,
+    /// Recent complete tasks for VAE batches.
+    pub buffer: TaskBuffer,
+    /// Subsampling and shuffling stream.
+    pub rng: SplitMix64,
+    device: Device,
+}
+
+fn named_group(
+    vs: &nn::VarStore,
+    group_of: impl Fn(&str) -> usize,
+) -> Vec<(String, Tensor, usize)> {
+    let mut v: Vec<(String, Tensor, usize)> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .map(|(name, t)| {
+            let g = group_of(&name);
+            (name, t, g)
+        })
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn model_group(name: &str) -> usize {
+    if name.starts_with("policy.") {
+        GROUP_POLICY
+    } else if name.ends_with("meta_a") || name.ends_with("meta_b") {
+        GROUP_HEBB_META
+    } else {
+        GROUP_MODEL
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+/// `[P]`-sized decode pairs over a `[T, B]` batch: for each of the chosen
+/// tasks, `times` source times × `decode` decode times, horizons 1 + n, with
+/// the target of horizon i at decode time + `offset` + i.
+fn sample_pairs(
+    rng: &mut SplitMix64,
+    lengths: &[usize],
+    tasks: &[usize],
+    b: usize,
+    times: usize,
+    decode: usize,
+    horizons: usize,
+    offset: usize,
+    device: Device,
+) -> Option<DecodePairs> {
+    let mut latent_rows = Vec::new();
+    let mut rows = Vec::new();
+    let mut valid = Vec::new();
+    for &j in tasks {
+        let len = lengths[j];
+        if len == 0 {
+            continue;
+        }
+        for _ in 0..times {
+            let t = (rng.next_u64() % len as u64) as usize;
+            for _ in 0..decode {
+                let d = (rng.next_u64() % len as u64) as usize;
+                latent_rows.push((t * b + j) as i64);
+                for i in 0..horizons {
+                    let u = d + offset + i;
+                    rows.push((u.min(len - 1) * b + j) as i64);
+                    valid.push(if u < len { 1f32 } else { 0.0 });
+                }
+            }
+        }
+    }
+    if latent_rows.is_empty() {
+        return None;
+    }
+    let p = latent_rows.len() as i64;
+    let h = horizons as i64;
+    Some(DecodePairs {
+        latent_rows: Tensor::from_slice(&latent_rows).to_device(device),
+        rows: Tensor::from_slice(&rows).reshape([p, h]).to_device(device),
+        valid: Tensor::from_slice(&valid).reshape([p, h]).to_device(device),
+    })
+}
+
+/// Concatenates per-chunk outputs along time (truncated BPTT).
+fn cat_outputs(parts: Vec<SequenceOutput>) -> SequenceOutput {
+    let cat = |f: &dyn Fn(&SequenceOutput) -> Option<Tensor>| -> Option<Tensor> {
+        let v: Option<Vec<Tensor>> = parts.iter().map(f).collect();
+        v.map(|v| Tensor::cat(&v, 0))
+    };
+    SequenceOutput {
+        logits: cat(&|o| Some(o.logits.shallow_clone())).expect("logits"),
+        values: cat(&|o| Some(o.values.shallow_clone())).expect("values"),
+        encoder_hidden: cat(&|o| Some(o.encoder_hidden.shallow_clone())).expect("hidden"),
+        latent_mean: cat(&|o| o.latent_mean.as_ref().map(Tensor::shallow_clone)),
+        latent_logvar: cat(&|o| o.latent_logvar.as_ref().map(Tensor::shallow_clone)),
+        latent_sample: cat(&|o| o.latent_sample.as_ref().map(Tensor::shallow_clone)),
+        world_model_out: cat(&|o| o.world_model_out.as_ref().map(Tensor::shallow_clone)),
+        value_predictor_out: cat(&|o| o.value_predictor_out.as_ref().map(Tensor::shallow_clone)),
+        controller_out: cat(&|o| o.controller_out.as_ref().map(Tensor::shallow_clone)),
+        memory_read: cat(&|o| o.memory_read.as_ref().map(Tensor::shallow_clone)),
+        // Retrieval reads stay within a chunk's episodes: they are chunk-local.
+        memory_events: None,
+    }
+}
+
+impl Learner {
+    /// A learner with freshly initialised weights.
+    pub fn new(
+        cfg: TrainConfig,
+        device: Device,
+    ) -> Result<Learner, crate::config::TrainConfigError> {
+        let model_cfg = cfg.model_config()?;
+        tch::set_num_threads(cfg.run.threads);
+        let agent = Agent::new(&model_cfg, device, cfg.run.seed);
+        let decoders_vs = nn::VarStore::new(device);
+        let decoders = Decoders::new(decoders_vs.root() / "decoders", &model_cfg);
+        let rnd = match model_cfg.exploration {
+            ExplorationBonus::BeBold => Some(Rnd::new(OBS_DIM, device, cfg.run.seed + 1)),
+            ExplorationBonus::HyperX => Some(Rnd::new(
+                OBS_DIM + 2 * model_cfg.encoder.latent,
+                device,
+                cfg.run.seed + 1,
+            )),
+            _ => None,
+        };
+        let o = &cfg.optim;
+        let opt = Adam::new(
+            named_group(&agent.vs, model_group),
+            o.adam_beta1,
+            o.adam_beta2,
+            o.adam_eps,
+        );
+        let mut heads = named_group(&decoders_vs, |_| 0);
+        if let Some(r) = &rnd {
+            heads.extend(
+                named_group(&r.predictor_vs, |_| 0)
+                    .into_iter()
+                    .map(|(n, t, g)| (format!("rnd.{n}"), t, g)),
+            );
+        }
+        let opt_heads = Adam::new(heads, o.adam_beta1, o.adam_beta2, o.adam_eps);
+        let buffer = TaskBuffer::new(cfg.elbo.buffer_tasks);
+        let rng = SplitMix64::for_seed(cfg.run.seed as u64);
+        let mut learner = Learner {
+            cfg,
+            agent,
+            decoders_vs,
+            decoders,
+            rnd,
+            opt,
+            opt_heads,
+            updates: 0,
+            frames: 0,
+            buffer,
+            rng,
+            device,
+        };
+        learner.apply_schedules();
+        Ok(learner)
+    }
+
+    /// The policy version actors should tag data with (= updates done).
+    pub fn version(&self) -> u64 {
+        self.updates
+    }
+
+    fn apply_schedules(&mut self) {
+        let o = &self.cfg.optim;
+        let frac = if o.anneal_lr {
+            linear_anneal(self.updates, self.cfg.total_updates())
+        } else {
+            1.0
+        };
+        self.opt.set_lr(GROUP_POLICY, o.lr_policy * frac);
+        self.opt.set_lr(GROUP_MODEL, o.lr_model * frac);
+        self.opt.set_lr(
+            GROUP_HEBB_META,
+            o.lr_hebb * step_lr(self.updates, o.hebb_lr_step, o.hebb_lr_gamma),
+        );
+        self.opt_heads.set_lr(0, o.lr_model * frac);
+    }
+
+    fn forward(&self, inputs: &SequenceInputs, n: i64) -> SequenceOutput {
+        let model = &self.agent.model;
+        let state = model.initial_state(n, self.device);
+        let tbptt = self.cfg.ppo.tbptt as i64;
+        let t_len = inputs.len();
+        if tbptt == 0 || tbptt >= t_len {
+            return model.forward(inputs, &state).0;
+        }
+        let mut parts = Vec::new();
+        let mut state: RecurrentState = state;
+        let mut start = 0;
+        while start < t_len {
+            let len = tbptt.min(t_len - start);
+            let chunk = SequenceInputs {
+                images: inputs.images.narrow(0, start, len),
+                prev_actions: inputs.prev_actions.narrow(0, start, len),
+                rewards: inputs.rewards.narrow(0, start, len),
+                episode_start: inputs.episode_start.narrow(0, start, len),
+                task_start: inputs.task_start.narrow(0, start, len),
+                latent_noise: inputs.latent_noise.narrow(0, start, len),
+            };
+            let (out, next) = model.forward(&chunk, &state);
+            parts.push(out);
+            state = next.detach();
+            start += len;
+        }
+        cat_outputs(parts)
+    }
+
+    /// Per-step prediction errors of the one-step decoders `[T·B]` each
+    /// (state MSE, action NLL, reward BCE) for the batch's transitions.
+    fn prediction_errors(
+        &self,
+        out: &SequenceOutput,
+        batch: &TaskBatch,
+    ) -> Option<(Tensor, Tensor, Tensor)> {
+        let dec = self.decoders.as_ref()?;
+        let m = decoder_latent(out)?;
+        let rows = (batch.t_len * batch.b) as usize;
+        let h = 1 + dec.n_step();
+        let flat = |x: &Tensor, last: i64| x.reshape([rows as i64, last]);
+        let obs = flat(&batch.obs, OBS_DIM);
+        let next = flat(&batch.next_obs, OBS_DIM);
+        let actions = batch.actions.reshape([rows as i64, 1]).repeat([1, h]);
+        let rewards = batch.rewards.reshape([rows as i64]);
+        let zeros = Tensor::zeros([rows as i64], (Kind::Float, self.device));
+        Some(tch::no_grad(|| {
+            let e_s = dec
+                .predict_states(&m, &obs, &actions)
+                .map(|p| {
+                    (p.select(1, 0) - &next)
+                        .square()
+                        .mean_dim(1, false, Kind::Float)
+                })
+                .unwrap_or_else(|| zeros.shallow_clone());
+            let states = next.unsqueeze(1).repeat([1, h, 1]);
+            let states = Tensor::cat(&[obs.unsqueeze(1), states], 1);
+            let e_a = dec
+                .predict_actions(&m, &states)
+                .map(|l| {
+                    -l.select(1, 0)
+                        .log_softmax(-1, Kind::Float)
+                        .gather(1, &actions.narrow(1, 0, 1), false)
+                        .squeeze_dim(1)
+                })
+                .unwrap_or_else(|| zeros.shallow_clone());
+            let next_h = next.unsqueeze(1).repeat([1, h, 1]);
+            let e_r = dec
+                .predict_rewards(&m, &next_h, &actions)
+                .map(|l| {
+                    l.select(1, 0).binary_cross_entropy_with_logits::<Tensor>(
+                        &rewards.gt(0.0).to_kind(Kind::Float),
+                        None,
+                        None,
+                        tch::Reduction::None,
+                    )
+                })
+                .unwrap_or_else(|| zeros.shallow_clone());
+            (e_s, e_a, e_r)
+        }))
+    }
+
+    /// The rewards PPO is trained on, per task, and bonus diagnostics.
+    // Tensor sums stay out of place: `+=` would modify graph tensors in place.
+    #[allow(clippy::assign_op_pattern)]
+    fn shaped_rewards(
+        &self,
+        tasks: &[&TaskTrajectory],
+        batch: &TaskBatch,
+        out: &SequenceOutput,
+        stats: &mut UpdateStats,
+    ) -> Vec<Vec<f32>> {
+        let r = &self.cfg.reward;
+        let rows = batch.t_len * batch.b;
+        let mut bonus = Tensor::zeros([rows], (Kind::Float, self.device));
+        match self.agent.config().exploration {
+            ExplorationBonus::MemoryCuriosity if r.curiosity_beta > 0.0 => {
+                if let Some((e_s, e_a, e_r)) = self.prediction_errors(out, batch) {
+                    let curiosity =
+                        e_s * r.lambda_state + e_a * r.lambda_action + e_r * r.lambda_reward;
+                    bonus = curiosity * batch.newness.reshape([rows]) * r.curiosity_beta;
+                }
+            }
+            ExplorationBonus::BeBold => {
+                if let Some(rnd) = &self.rnd {
+                    let first =
+                        Tensor::from_slice(&first_visit(tasks, batch.t_len)).to_device(self.device);
+                    bonus = bebold_bonus(
+                        rnd,
+                        &batch.obs.reshape([rows, OBS_DIM]),
+                        &batch.next_obs.reshape([rows, OBS_DIM]),
+                        &first,
+                        r.bebold_scale,
+                    );
+                }
+            }
+            ExplorationBonus::HyperX => {
+                let total = self.cfg.run.total_frames;
+                let frac = self.cfg.reward.hyperx_anneal_fraction;
+                let w_rnd = hyperx_weight(r.hyperx_rnd_weight, self.frames, total, frac);
+                let w_vae = hyperx_weight(r.hyperx_vae_weight, self.frames, total, frac);
+                if let (Some(rnd), Some(hyper)) = (&self.rnd, hyper_state(out, &batch.next_obs)) {
+                    bonus = rnd.novelty(&hyper) * w_rnd;
+                }
+                if let Some((e_s, _, _)) = self.prediction_errors(out, batch) {
+                    bonus = bonus + e_s * w_vae;
+                }
+            }
+            _ => {}
+        }
+        let valid = batch.valid.reshape([rows]);
+        stats.insert(
+            "reward/bonus_mean",
+            masked_mean(&bonus, &valid).double_value(&[]),
+        );
+        let bonus = tensor_to_per_task(&bonus.reshape([batch.t_len, batch.b]), &batch.lengths);
+        tasks
+            .iter()
+            .zip(bonus)
+            .map(|(task, b)| {
+                task.rewards
+                    .iter()
+                    .zip(b)
+                    .map(|(&x, b)| x * r.extrinsic_scale as f32 + b)
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// One update on `tasks` (complete, validated). Returns its statistics.
+    pub fn update(&mut self, tasks: &[TaskTrajectory]) -> UpdateStats {
+        let latent = self.agent.config().encoder.latent;
+        let refs: Vec<&TaskTrajectory> = tasks.iter().collect();
+        let batch = TaskBatch::new(&refs, latent, self.device);
+        let mut stats = UpdateStats::new();
+        // Current-weights pass: critic values, latents for the bonuses.
+        let out0 = tch::no_grad(|| self.forward(&batch.inputs, batch.b));
+        let values0 = tensor_to_per_task(&out0.values, &batch.lengths);
+        let shaped = self.shaped_rewards(&refs, &batch, &out0, &mut stats);
+        let (gamma, lambda) = (self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda);
+        let mut advantages = Vec::with_capacity(tasks.len());
+        let mut returns = Vec::with_capacity(tasks.len());
+        let mut vp_targets = Vec::with_capacity(tasks.len());
+        for (r, v) in shaped.iter().zip(&values0) {
+            let (adv, ret) = gae(r, v, gamma, lambda);
+            vp_targets.push(match self.cfg.value_prediction.target {
+                ValueTarget::KStepTd => k_step_returns(r, v, gamma, self.cfg.value_prediction.k),
+                ValueTarget::Gae => ret.clone(),
+            });
+            advantages.push(adv);
+            returns.push(ret);
+        }
+        stats.insert(
+            "reward/shaped_mean",
+            shaped.iter().flatten().map(|&x| f64::from(x)).sum::<f64>()
+                / batch.frames().max(1) as f64,
+        );
+
+        let n_tasks = tasks.len();
+        let minibatches = self.cfg.ppo.minibatches.min(n_tasks).max(1);
+        let mut sums: BTreeMap<&'static str, f64> = BTreeMap::new();
+        let mut count = 0.0;
+        for _epoch in 0..self.cfg.ppo.epochs {
+            let mut order: Vec<usize> = (0..n_tasks).collect();
+            for i in (1..order.len()).rev() {
+                order.swap(i, (self.rng.next_u64() % (i as u64 + 1)) as usize);
+            }
+            for mb in 0..minibatches {
+                let chosen: Vec<usize> = order
+                    .iter()
+                    .copied()
+                    .skip(mb)
+                    .step_by(minibatches)
+                    .collect();
+                let extra = self
+                    .buffer
+                    .sample(self.cfg.elbo.buffer_tasks_per_minibatch, &mut self.rng);
+                let mb_stats = self.minibatch_step(
+                    tasks,
+                    &chosen,
+                    &extra,
+                    &advantages,
+                    &returns,
+                    &values0,
+                    &vp_targets,
+                );
+                for (k, v) in mb_stats {
+                    *sums.entry(k).or_insert(0.0) += v;
+                }
+                count += 1.0;
+            }
+        }
+        for (k, v) in sums {
+            stats.insert(k, v / count);
+        }
+        // Running statistics move only here, between updates (the model's
+        // invariant: acting and recomputing never change them).
+        self.update_normalizers(&batch, &out0);
+        for t in tasks {
+            self.buffer.push(t.clone());
+        }
+        self.updates += 1;
+        self.frames += batch.frames() as u64;
+        self.apply_schedules();
+        stats
+    }
+
+    #[allow(clippy::too_many_arguments, clippy::assign_op_pattern)]
+    fn minibatch_step(
+        &mut self,
+        tasks: &[TaskTrajectory],
+        chosen: &[usize],
+        extra: &[TaskTrajectory],
+        advantages: &[Vec<f32>],
+        returns: &[Vec<f32>],
+        values0: &[Vec<f32>],
+        vp_targets: &[Vec<f32>],
+    ) -> BTreeMap<&'static str, f64> {
+        let latent = self.agent.config().encoder.latent;
+        let mut refs: Vec<&TaskTrajectory> = chosen.iter().map(|&i| &tasks[i]).collect();
+        let n_current = refs.len();
+        refs.extend(extra.iter());
+        let batch = TaskBatch::new(&refs, latent, self.device);
+        let (t_len, b) = (batch.t_len, batch.b);
+        let rows = t_len * b;
+        // PPO and value losses only on the current batch's tasks.
+        let mut current = vec![0f32; b as usize];
+        current[..n_current].iter_mut().for_each(|c| *c = 1.0);
+        let current = Tensor::from_slice(&current)
+            .to_device(self.device)
+            .unsqueeze(0);
+        let policy_mask = &batch.valid * &current;
+        let pad = |v: Vec<Vec<f32>>| {
+            let mut v = v;
+            v.extend(extra.iter().map(|t| vec![0.0; t.len()]));
+            per_task_to_tensor(&v, t_len, self.device)
+        };
+        let adv = pad(chosen.iter().map(|&i| advantages[i].clone()).collect());
+        let ret = pad(chosen.iter().map(|&i| returns[i].clone()).collect());
+        let old_v = pad(chosen.iter().map(|&i| values0[i].clone()).collect());
+        let vp_t = pad(chosen.iter().map(|&i| vp_targets[i].clone()).collect());
+
+        let out = self.forward(&batch.inputs, b);
+        let logp = action_log_probs(&out.logits, &batch.actions);
+        let entropy = masked_mean(&policy_entropy(&out.logits), &policy_mask);
+        let adv = if self.cfg.ppo.normalize_advantages {
+            normalize(&adv, &policy_mask)
+        } else {
+            adv
+        };
+        let pl = policy_loss(
+            &logp,
+            &batch.behaviour_log_probs,
+            &adv,
+            self.cfg.ppo.clip,
+            &policy_mask,
+        );
+        let vl = value_loss(
+            &out.values,
+            &old_v,
+            &ret,
+            self.cfg.ppo.value_clip,
+            &policy_mask,
+        );
+        let p = &self.cfg.ppo;
+        let mut loss = &pl.pg_loss + &vl * p.value_coef - &entropy * p.entropy_coef;
+        let mut stats = BTreeMap::new();
+        stats.insert("losses/policy", pl.pg_loss.double_value(&[]));
+        stats.insert("losses/value", vl.double_value(&[]));
+        stats.insert("losses/entropy", entropy.double_value(&[]));
+        stats.insert("losses/clipfrac", pl.clipfrac);
+        stats.insert("losses/approx_kl", pl.approx_kl);
+
+        let lengths = batch.lengths.clone();
+        let all: Vec<usize> = (0..b as usize).collect();
+        let cur: Vec<usize> = (0..n_current).collect();
+        // ELBO over every task of the minibatch (current + buffer).
+        if let (Some(dec), Some(m), Some(mu), Some(lv)) = (
+            &self.decoders,
+            decoder_latent(&out),
+            &out.latent_mean,
+            &out.latent_logvar,
+        ) {
+            let e = &self.cfg.elbo;
+            if e.coef > 0.0 {
+                let h = 1 + dec.n_step() as usize;
+                if let Some(pairs) = sample_pairs(
+                    &mut self.rng,
+                    &lengths,
+                    &all,
+                    b as usize,
+                    e.elbo_times,
+                    e.decode_times,
+                    h,
+                    0,
+                    self.device,
+                ) {
+                    let data = ElboData {
+                        latent: &m,
+                        obs: &batch.obs.reshape([rows, OBS_DIM]),
+                        next_obs: &batch.next_obs.reshape([rows, OBS_DIM]),
+                        actions: &batch.actions.reshape([rows]),
+                        rewards: &batch.rewards.reshape([rows]),
+                    };
+                    let terms = reconstruction(dec, &data, &pairs, e.horizon_discount);
+                    let kl = kl_term(mu, lv, &batch.valid, e.kl_to_prior);
+                    let elbo = &terms.state * e.state_coef
+                        + &terms.reward * e.reward_coef
+                        + &terms.action * e.action_coef
+                        + &kl * e.kl_weight;
+                    stats.insert("losses/elbo_state", terms.state.double_value(&[]));
+                    stats.insert("losses/elbo_reward", terms.reward.double_value(&[]));
+                    stats.insert("losses/elbo_action", terms.action.double_value(&[]));
+                    stats.insert("losses/elbo_kl", kl.double_value(&[]));
+                    loss = loss + elbo * e.coef;
+                }
+            }
+        }
+        // Level-2 value prediction on the current tasks.
+        if let (Some(dec), Some(o2)) = (&self.decoders, &out.value_predictor_out) {
+            let v = &self.cfg.value_prediction;
+            if v.coef > 0.0 {
+                let h = 1 + dec.n_step() as usize;
+                let mut rng_a = SplitMix64::for_seed(self.rng.next_u64());
+                let mut rng_b = rng_a.clone();
+                let pairs = sample_pairs(
+                    &mut rng_a,
+                    &lengths,
+                    &cur,
+                    b as usize,
+                    v.times,
+                    v.decode_times,
+                    h,
+                    0,
+                    self.device,
+                );
+                let targets = sample_pairs(
+                    &mut rng_b,
+                    &lengths,
+                    &cur,
+                    b as usize,
+                    v.times,
+                    v.decode_times,
+                    h,
+                    1,
+                    self.device,
+                );
+                if let (Some(pairs), Some(targets)) = (pairs, targets) {
+                    let o2 = o2.reshape([rows, -1]);
+                    if let Some(vp) = value_prediction_loss(
+                        dec,
+                        &o2,
+                        &batch.obs.reshape([rows, OBS_DIM]),
+                        &batch.actions.reshape([rows]),
+                        &vp_t.reshape([rows]),
+                        &pairs,
+                        &targets,
+                    ) {
+                        stats.insert("losses/value_prediction", vp.double_value(&[]));
+                        loss = loss + vp * v.coef;
+                    }
+                }
+            }
+        }
+        // Memory losses.
+        if let Some(mem) = &self.agent.model.memory {
+            let ml = &self.cfg.memory_loss;
+            if ml.retrieval_coef > 0.0 {
+                if let Some(events) = &out.memory_events {
+                    let q = ml.retrieval_events.max(1);
+                    let mut times = Vec::with_capacity(b as usize * q);
+                    for &len in &lengths {
+                        for _ in 0..q {
+                            times.push((self.rng.next_u64() % len.max(1) as u64) as i64);
+                        }
+                    }
+                    let times = Tensor::from_slice(&times)
+                        .reshape([b, q as i64])
+                        .to_device(self.device);
+                    let episode = episode_ids(&batch, self.device);
+                    let rl = retrieval_loss(mem, events, &episode, &policy_mask, &times);
+                    stats.insert("losses/memory_retrieval", rl.double_value(&[]));
+                    loss = loss + rl * ml.retrieval_coef;
+                }
+            }
+            if ml.hebb_l2 > 0.0
+                && self
+                    .agent
+                    .config()
+                    .memory
+                    .as_ref()
+                    .is_some_and(|m| m.hebbian)
+            {
+                let l2 = hebbian_l2(&mem.hebb_a, &mem.hebb_b, ml.hebb_l2);
+                stats.insert("losses/hebb_l2", l2.double_value(&[]));
+                loss = loss + l2;
+            }
+        }
+        // RND predictor (BeBold on observations, HyperX on hyper-states).
+        if let Some(rnd) = &self.rnd {
+            let valid_rows = batch.valid.reshape([rows]).nonzero().squeeze_dim(1);
+            let input = match self.agent.config().exploration {
+                ExplorationBonus::HyperX => hyper_state(&out, &batch.next_obs).map(|h| h.detach()),
+                _ => Some(batch.next_obs.reshape([rows, OBS_DIM])),
+            };
+            if let Some(x) = input {
+                let rl = rnd.loss(&x.index_select(0, &valid_rows));
+                stats.insert("losses/rnd", rl.double_value(&[]));
+                loss = loss + rl;
+            }
+        }
+        stats.insert("losses/total", loss.double_value(&[]));
+        self.opt.zero_grad();
+        self.opt_heads.zero_grad();
+        loss.backward();
+        let max = self.cfg.ppo.max_grad_norm;
+        stats.insert("losses/grad_norm", self.opt.clip_grad_norm(max));
+        self.opt_heads.clip_grad_norm(max);
+        self.opt.step();
+        self.opt_heads.step();
+        stats
+    }
+
+    fn update_normalizers(&mut self, batch: &TaskBatch, out: &SequenceOutput) {
+        let rows = batch.t_len * batch.b;
+        let valid_rows = batch.valid.reshape([rows]).nonzero().squeeze_dim(1);
+        let pick = |x: &Tensor| x.reshape([rows, -1]).index_select(0, &valid_rows);
+        let policy = &mut self.agent.model.policy;
+        policy.obs_norm.update(&pick(&batch.obs));
+        let task = match (&out.latent_mean, &out.latent_logvar) {
+            (Some(mu), Some(lv)) => Tensor::cat(&[mu, lv], 2),
+            _ => out.encoder_hidden.shallow_clone(),
+        };
+        policy.task_norm.update(&pick(&task));
+        if let (Some(norm), Some(o3)) = (policy.controller_norm.as_mut(), &out.controller_out) {
+            norm.update(&pick(o3));
+        }
+    }
+}
+
+/// The decoder latent z ‖ o1 (or z alone) flattened to `[T·B, d]`.
+fn decoder_latent(out: &SequenceOutput) -> Option<Tensor> {
+    let z = out.latent_sample.as_ref()?;
+    let size = z.size();
+    let rows = size[0] * size[1];
+    Some(match &out.world_model_out {
+        Some(o1) => Tensor::cat(&[z.reshape([rows, -1]), o1.reshape([rows, -1])], 1),
+        None => z.reshape([rows, -1]),
+    })
+}
+
+/// HyperX's hyper-state of the next step: next observation ‖ belief.
+fn hyper_state(out: &SequenceOutput, next_obs: &Tensor) -> Option<Tensor> {
+    let mu = out.latent_mean.as_ref()?;
+    let lv = out.latent_logvar.as_ref()?;
+    let size = mu.size();
+    let rows = size[0] * size[1];
+    Some(Tensor::cat(
+        &[
+            next_obs.reshape([rows, OBS_DIM]),
+            mu.reshape([rows, -1]).detach(),
+            lv.reshape([rows, -1]).detach(),
+        ],
+        1,
+    ))
+}
+
+/// `[T, B]` int64 episode index of every step.
+fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
+    let ids: Vec<Vec<f32>> = batch
+        .host_episode
+        .iter()
+        .map(|v| v.iter().map(|&e| e as f32).collect())
+        .collect();
+    per_task_to_tensor(&ids, batch.t_len, device).to_kind(Kind::Int64)
+}

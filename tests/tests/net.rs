@@ -1,0 +1,327 @@
+//! The actor's client against the learner's service, in-process on
+//! 127.0.0.1:0: what a real actor sees (typed handshake, credits that stall
+//! it, outcomes, policy notices, verified weights, TLS, reconnects). Every
+//! wait is bounded by a timeout.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use actor::client::{
+    run_with_reconnect, Backoff, ClientError, LearnerClient, OutcomeKind, SessionConfig,
+};
+use common::minigrid::IMAGE_LEN;
+use common::model::ModelConfig;
+use common::rollout::TaskTrajectory;
+use common::wire;
+use learner::metrics::Metrics;
+use learner::service::{
+    serve, Channels, PolicySnapshot, ServeError, ServiceConfig, Submitted, TlsIdentity,
+    DEFAULT_INITIAL_CREDITS,
+};
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::task::JoinHandle;
+
+const ENV: &str = "MiniGrid-Empty-5x5-v0";
+const TOKEN: &str = "t0ken";
+const LIMIT: Duration = Duration::from_secs(10);
+const QUIET: Duration = Duration::from_millis(300);
+
+fn config() -> ServiceConfig {
+    ServiceConfig {
+        run_id: "it-run".into(),
+        model_config: ModelConfig::bimrl(100),
+        env_id: ENV.into(),
+        episodes_per_task: 4,
+        latent_dim: 8,
+        horizon: 400,
+        max_policy_lag: 4,
+        auth_token: Some(TOKEN.into()),
+        max_message_bytes: wire::DEFAULT_MAX_MESSAGE_BYTES,
+        initial_credits: DEFAULT_INITIAL_CREDITS,
+    }
+}
+
+fn sample(len: usize, version: u64) -> TaskTrajectory {
+    let mut episode_start = vec![false; len];
+    for e in 0..4 {
+        episode_start[e * len / 4] = true;
+    }
+    TaskTrajectory {
+        env_id: ENV.into(),
+        seed: 9,
+        episodes: 4,
+        images: vec![2; len * IMAGE_LEN],
+        actions: vec![2; len],
+        rewards: vec![0.0; len],
+        episode_start,
+        terminal_images: vec![2; 4 * IMAGE_LEN],
+        behaviour_log_probs: vec![-1.0; len],
+        behaviour_values: vec![0.0; len],
+        latent_noise: vec![0.5; len * 8],
+        newness: vec![0.0; len],
+        policy_version: version,
+    }
+}
+
+struct Learner {
+    addr: String,
+    metrics: Arc<Metrics>,
+    policy: watch::Sender<Arc<PolicySnapshot>>,
+    trajectories: mpsc::Receiver<Submitted>,
+    stop: oneshot::Sender<()>,
+    server: JoinHandle<Result<(), ServeError>>,
+}
+
+async fn start(capacity: usize, tls: Option<TlsIdentity>) -> Learner {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("binds");
+    let addr = listener.local_addr().expect("addr").to_string();
+    let metrics = Arc::new(Metrics::new());
+    let (policy, policy_rx) = watch::channel(Arc::new(PolicySnapshot::new(1, vec![0u8; 16])));
+    let (traj_tx, trajectories) = mpsc::channel(capacity);
+    let (stop, stop_rx) = oneshot::channel::<()>();
+    let server = tokio::spawn(serve(
+        listener,
+        config(),
+        Channels {
+            policy: policy_rx,
+            trajectories: traj_tx,
+        },
+        metrics.clone(),
+        tls,
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    Learner {
+        addr,
+        metrics,
+        policy,
+        trajectories,
+        stop,
+        server,
+    }
+}
+
+impl Learner {
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        tokio::time::timeout(LIMIT, self.server)
+            .await
+            .expect("stops in time")
+            .expect("no panic")
+            .expect("clean stop");
+    }
+}
+
+#[tokio::test]
+async fn an_actor_handshakes_streams_tasks_and_pulls_new_weights() {
+    let mut learner = start(8, None).await;
+    let mut client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
+        .await
+        .expect("connects");
+    let run = client.handshake("actor-a", 77).await.expect("handshake");
+    assert_eq!(
+        (run.env_id.as_str(), run.horizon, run.policy_version),
+        (ENV, 400, 1)
+    );
+    assert_eq!(run.model_config, ModelConfig::bimrl(100));
+
+    let mut sender = client
+        .open_trajectories("actor-a", 77)
+        .await
+        .expect("stream opens");
+    let mut watch = client.watch_policy("actor-a").await.expect("watch opens");
+    assert_eq!(watch.latest_version(), 1);
+
+    let good = sample(40, 1);
+    let seq = sender.send(good.clone()).await.expect("sent");
+    let outcome = tokio::time::timeout(LIMIT, sender.next_outcome())
+        .await
+        .expect("in time")
+        .expect("an outcome");
+    assert_eq!(
+        (outcome.sequence, outcome.kind),
+        (seq, OutcomeKind::Accepted)
+    );
+    let submitted = learner.trajectories.recv().await.expect("forwarded");
+    assert_eq!(
+        (submitted.actor_id.as_str(), submitted.incarnation),
+        ("actor-a", 77)
+    );
+    assert_eq!(submitted.trajectory, good);
+
+    let mut bad = sample(40, 1);
+    bad.latent_noise.pop();
+    sender.send(bad).await.expect("sent");
+    let outcome = tokio::time::timeout(LIMIT, sender.next_outcome())
+        .await
+        .expect("in time")
+        .expect("an outcome");
+    assert_eq!(outcome.kind, OutcomeKind::Rejected);
+    assert!(
+        outcome.reason.contains("latent_noise"),
+        "{}",
+        outcome.reason
+    );
+    assert_eq!(learner.metrics.rejected("length"), 1);
+    assert_eq!(sender.counts().accepted, 1);
+
+    // A 3.5 MiB blob at version 2: announced, then fetched and verified.
+    let blob: Vec<u8> = (0..(7usize << 19)).map(|i| (i % 251) as u8).collect();
+    learner
+        .policy
+        .send(Arc::new(PolicySnapshot::new(2, blob.clone())))
+        .expect("published");
+    let version = tokio::time::timeout(LIMIT, watch.changed())
+        .await
+        .expect("in time")
+        .expect("announced");
+    assert_eq!(version, 2);
+    let (got, weights) = client.fetch_weights(0).await.expect("downloads");
+    assert_eq!((got, weights.len()), (2, blob.len()));
+    assert!(weights == blob);
+    let err = client.fetch_weights(1).await.expect_err("gone");
+    assert!(!err.is_fatal(), "{err}");
+    learner.stop().await;
+}
+
+#[tokio::test]
+async fn a_third_send_waits_until_the_trainer_drains_one() {
+    let mut learner = start(2, None).await;
+    let mut client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
+        .await
+        .expect("connects");
+    client.handshake("actor-b", 1).await.expect("handshake");
+    let mut sender = client
+        .open_trajectories("actor-b", 1)
+        .await
+        .expect("stream opens");
+    for _ in 0..2 {
+        tokio::time::timeout(LIMIT, sender.send(sample(20, 1)))
+            .await
+            .expect("a credit in time")
+            .expect("sent");
+    }
+    let mut third = Box::pin(sender.send(sample(20, 1)));
+    assert!(
+        tokio::time::timeout(QUIET, &mut third).await.is_err(),
+        "the third send must wait for a credit"
+    );
+    learner.trajectories.recv().await.expect("drains one");
+    tokio::time::timeout(LIMIT, third)
+        .await
+        .expect("proceeds once a slot frees up")
+        .expect("sent");
+    learner.stop().await;
+}
+
+#[tokio::test]
+async fn an_oversized_task_is_refused_before_it_uses_a_credit() {
+    let learner = start(2, None).await;
+    let mut client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
+        .await
+        .expect("connects")
+        .with_max_message_bytes(2 << 20);
+    client.handshake("actor-f", 1).await.expect("handshake");
+    let mut sender = client
+        .open_trajectories("actor-f", 1)
+        .await
+        .expect("stream opens");
+    let granted = async {
+        while sender.credits() < 2 {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    };
+    tokio::time::timeout(LIMIT, granted).await.expect("credits");
+    // ~2.9 MiB of images alone.
+    let err = sender.send(sample(20_000, 1)).await.expect_err("too large");
+    assert!(
+        matches!(err, ClientError::TooLarge { limit, .. } if limit == 2 << 20),
+        "{err}"
+    );
+    assert_eq!(sender.credits(), 2);
+    learner.stop().await;
+}
+
+#[tokio::test]
+async fn a_wrong_token_is_fatal() {
+    let learner = start(2, None).await;
+    let mut client = LearnerClient::connect(&learner.addr, Some("nope"), None)
+        .await
+        .expect("connects");
+    let err = client.handshake("actor-c", 1).await.expect_err("refused");
+    assert!(err.is_fatal(), "{err}");
+    assert!(
+        matches!(&err, ClientError::Rpc { status, .. } if status.code() == tonic::Code::Unauthenticated)
+    );
+    learner.stop().await;
+}
+
+#[tokio::test]
+async fn the_client_speaks_tls_to_a_self_signed_learner() {
+    let cert =
+        rcgen::generate_simple_self_signed(vec!["127.0.0.1".to_owned()]).expect("certificate");
+    let cert_pem = cert.cert.pem();
+    let identity = TlsIdentity::from_pem(cert_pem.clone(), cert.signing_key.serialize_pem());
+    let learner = start(2, Some(identity)).await;
+    let ca_path = std::env::temp_dir().join(format!(
+        "bimrl-it-ca-{}-{}.pem",
+        std::process::id(),
+        actor::client::new_incarnation()
+    ));
+    std::fs::write(&ca_path, &cert_pem).expect("writes the CA");
+    let connected = LearnerClient::connect(&learner.addr, Some(TOKEN), Some(&ca_path)).await;
+    let _ = std::fs::remove_file(&ca_path);
+    let mut client = connected.expect("TLS handshake");
+    let run = client
+        .handshake("actor-d", 1)
+        .await
+        .expect("handshake over TLS");
+    assert_eq!(run.run_id, "it-run");
+    learner.stop().await;
+}
+
+#[tokio::test]
+async fn reconnects_use_a_new_incarnation_and_drop_the_old_session() {
+    let learner = start(4, None).await;
+    let cfg = SessionConfig {
+        learner_addr: learner.addr.clone(),
+        auth_token: Some(TOKEN.into()),
+        tls_ca: None,
+        actor_id: "actor-e".into(),
+        max_message_bytes: wire::DEFAULT_MAX_MESSAGE_BYTES,
+    };
+    let mut backoff = Backoff::new(Duration::from_millis(5), Duration::from_millis(20), 0.25, 1);
+    let mut incarnations = Vec::new();
+    let run = run_with_reconnect(&cfg, &mut backoff, |mut session| {
+        incarnations.push(session.incarnation);
+        let first = incarnations.len() == 1;
+        async move {
+            session
+                .trajectories
+                .send(sample(20, 1))
+                .await
+                .expect("sent");
+            if first {
+                // As if the stream broke mid-task.
+                return Err(ClientError::Closed {
+                    stream: "trajectory",
+                    status: None,
+                });
+            }
+            Ok(session.trajectories.next_outcome().await)
+        }
+    });
+    let outcome = tokio::time::timeout(LIMIT, run)
+        .await
+        .expect("in time")
+        .expect("the second session succeeds")
+        .expect("an outcome");
+    assert_eq!(outcome.kind, OutcomeKind::Accepted);
+    assert_eq!(incarnations.len(), 2);
+    assert_ne!(incarnations[0], incarnations[1]);
+    assert_eq!(backoff.attempt(), 1);
+    learner.stop().await;
+}
