@@ -24,6 +24,16 @@ impl SplitMix64 {
         }
     }
 
+    /// The generator's state (for checkpoints).
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
+    /// A generator resumed from `state()`.
+    pub fn from_state(state: u64) -> SplitMix64 {
+        SplitMix64 { state }
+    }
+
     /// The next output.
     #[inline]
     pub fn next_u64(&mut self) -> u64 {

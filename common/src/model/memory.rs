@@ -72,6 +72,20 @@ impl MemoryState {
         self.hebb_written = &self.hebb_written * keep;
     }
 
+    /// A copy sharing the tensors.
+    pub fn shallow(&self) -> MemoryState {
+        MemoryState {
+            epi_keys: self.epi_keys.shallow_clone(),
+            epi_values: self.epi_values.shallow_clone(),
+            hebb_keys: self.hebb_keys.shallow_clone(),
+            hebb_values: self.hebb_values.shallow_clone(),
+            refs: self.refs.shallow_clone(),
+            len: self.len.shallow_clone(),
+            hebb: self.hebb.shallow_clone(),
+            hebb_written: self.hebb_written.shallow_clone(),
+        }
+    }
+
     /// A copy cut off from the autograd graph.
     pub fn detach(&self) -> MemoryState {
         MemoryState {
@@ -288,15 +302,163 @@ impl Memory {
         }
         let keys = Tensor::stack(&tokens_k, 1); // [N, S, V]
         let values = Tensor::stack(&tokens_v, 1);
-        let flat = controller.transpose(0, 1).reshape([n, -1]);
-        let query = self
-            .combine_query2
-            .forward(&self.combine_query1.forward(&flat));
-        let combined = self.combine(&query, &keys, &values);
+        let combined = self.combine_readouts(controller, &keys, &values);
         MemoryRead {
             combined,
             attention,
         }
+    }
+
+    /// The combined readout m_t: the controller's previous state
+    /// `controller [U, N, H]` queries the readout tokens `[N, S, V]`.
+    pub fn combine_readouts(&self, controller: &Tensor, keys: &Tensor, values: &Tensor) -> Tensor {
+        let n = keys.size()[0];
+        let flat = controller.transpose(0, 1).reshape([n, -1]);
+        let query = self
+            .combine_query2
+            .forward(&self.combine_query1.forward(&flat));
+        self.combine(&query, keys, values)
+    }
+
+    /// Episodic readout tokens of every step of a sequence at once: each
+    /// step's queries attend over the earlier steps of its own episode (what
+    /// the step-by-step memory would hold), given every step's write key and
+    /// encoded value. `episode [N, T]` holds episode ids. Returns `(key,
+    /// value)` tokens `[T·N, V]` (time-major rows). Exact only for a
+    /// sequence that starts at a task start (empty memory).
+    pub fn episodic_tokens(
+        &self,
+        q: &MemoryQueries,
+        values: &Tensor,
+        episode: &Tensor,
+        t_len: i64,
+        n: i64,
+    ) -> (Tensor, Tensor) {
+        let (k, v) = (self.key_size, self.value_size);
+        let heads = self.cfg.read_heads;
+        let cap = self.cfg.capacity;
+        let queries = q
+            .epi_query
+            .reshape([t_len, n, heads, k])
+            .permute([1, 0, 2, 3]); // [N, T, H, K]
+        let keys = q.epi_key.reshape([t_len, n, k]).transpose(0, 1); // [N, T, K]
+        let vals = values.reshape([t_len, n, v]).transpose(0, 1); // [N, T, V]
+        let device = values.device();
+        let mut outs = Vec::new();
+        let mut c0 = 0;
+        while c0 < t_len {
+            let c = cap.min(t_len - c0);
+            let w0 = (c0 - cap).max(0);
+            let w = c0 + c - w0;
+            let qc = queries.narrow(1, c0, c).reshape([n, c * heads, k]);
+            let kw = keys.narrow(1, w0, w);
+            let vw = vals.narrow(1, w0, w);
+            let same = episode
+                .narrow(1, c0, c)
+                .unsqueeze(2)
+                .eq_tensor(&episode.narrow(1, w0, w).unsqueeze(1));
+            let tq = Tensor::arange_start(c0, c0 + c, (Kind::Int64, device)).unsqueeze(1);
+            let tk = Tensor::arange_start(w0, w0 + w, (Kind::Int64, device)).unsqueeze(0);
+            let visible = same
+                .logical_and(&tk.lt_tensor(&tq).unsqueeze(0))
+                .to_kind(Kind::Float); // [N, c, w]
+            let visible = visible
+                .unsqueeze(2)
+                .expand([n, c, heads, w], false)
+                .reshape([n, c * heads, w]);
+            let scores = qc.bmm(&kw.transpose(1, 2)) * (1.0 / (k as f64).sqrt());
+            let att = scores
+                .masked_fill(&visible.eq(0.0), -1e9)
+                .softmax(2, Kind::Float)
+                * &visible;
+            outs.push(att.bmm(&vw).reshape([n, c, heads * v]));
+            c0 += c;
+        }
+        let heads_out = Tensor::cat(&outs, 1)
+            .transpose(0, 1)
+            .reshape([t_len * n, heads * v]);
+        let epi = self.epi_aggregate.forward(&heads_out);
+        (
+            self.epi_read_key.forward(&epi),
+            self.epi_read_value.forward(&epi),
+        )
+    }
+
+    /// Hebbian readout tokens of every step at once. The Hebbian matrix
+    /// starts empty, changes at each `events` step in order (consolidation of
+    /// the listed steps, or a task reset), and every step reads the matrix in
+    /// force at its start. `hebb_values [T·N, V]` are the encoded values of
+    /// every step. Returns `(key, value)` tokens `[T·N, V]`.
+    pub fn hebbian_tokens(
+        &self,
+        q: &MemoryQueries,
+        hebb_values: &Tensor,
+        events: &[HebbianEvent],
+        t_len: i64,
+        n: i64,
+    ) -> (Tensor, Tensor) {
+        let (k, v) = (self.key_size, self.value_size);
+        let device = hebb_values.device();
+        let keys = q.hebb_key.reshape([t_len, n, k]).transpose(0, 1); // [N, T, K]
+        let vals = hebb_values.reshape([t_len, n, v]).transpose(0, 1); // [N, T, V]
+        let query = q.hebb_query.reshape([t_len, n, k]).transpose(0, 1); // [N, T, K]
+        let rule = HebbianRule {
+            w_max: self.cfg.w_max,
+            lr: self.cfg.hebb_lr,
+            steps: self.cfg.hebb_steps,
+        };
+        let (a, b) = (self.hebb_a.exp(), self.hebb_b.exp());
+        let mut w = Tensor::zeros([n, k, v], (Kind::Float, device));
+        let mut written = Tensor::zeros([n], (Kind::Float, device));
+        let mut raws = Vec::new();
+        let mut flags = Vec::new();
+        let mut prev = 0;
+        let mut bounds: Vec<(i64, Option<&HebbianEvent>)> =
+            events.iter().map(|e| (e.step, Some(e))).collect();
+        bounds.push((t_len, None));
+        for (step, event) in bounds {
+            if step > prev {
+                let seg = step - prev;
+                raws.push(query.narrow(1, prev, seg).bmm(&w)); // [N, seg, V]
+                flags.push(written.unsqueeze(1).expand([n, seg], false));
+                prev = step;
+            }
+            let Some(e) = event else { break };
+            if let Some(chosen) = &e.chosen_steps {
+                let picked = &keys * chosen.unsqueeze(2);
+                let kt = picked.transpose(1, 2);
+                let gate = e.gate.reshape([-1, 1, 1]);
+                w = hebbian_update(&w, &a, &b, &kt.bmm(&vals), &kt.bmm(&picked), &rule, &gate);
+                written = written.maximum(&e.gate);
+            }
+            if let Some(keep) = &e.keep {
+                w = &w * keep.reshape([-1, 1, 1]);
+                written = &written * keep;
+            }
+        }
+        let raw = Tensor::cat(&raws, 1)
+            .transpose(0, 1)
+            .reshape([t_len * n, v]);
+        let written = Tensor::cat(&flags, 1)
+            .transpose(0, 1)
+            .reshape([t_len * n, 1]);
+        let agg = self.hebb_aggregate.forward(&raw);
+        (
+            self.hebb_read_key.forward(&agg) * &written,
+            self.hebb_read_value.forward(&agg) * &written,
+        )
+    }
+
+    /// The episodic and Hebbian value encodings of controller outputs
+    /// `[M, V]` (detached: values never train the controller).
+    pub fn encode_values(&self, o3: &Tensor) -> (Tensor, Tensor) {
+        let o3 = o3.detach();
+        (self.epi_value.forward(&o3), self.hebb_value.forward(&o3))
+    }
+
+    /// Whether the Hebbian memory is on.
+    pub fn hebbian(&self) -> bool {
+        self.cfg.hebbian
     }
 
     /// Multi-head attention of one query `[N, V]` over `S` tokens `[N, S, V]`.
@@ -483,6 +645,21 @@ impl Memory {
     pub fn capacity(&self) -> i64 {
         self.cfg.capacity
     }
+}
+
+/// A change of the Hebbian matrix at the start of `step` (for
+/// [`Memory::hebbian_tokens`]).
+#[derive(Debug)]
+pub struct HebbianEvent {
+    /// The step at whose start it happens.
+    pub step: i64,
+    /// `[N, T]` 1 for the steps consolidated now (the ending episode's chosen
+    /// slots), with `gate [N]` 1 for the envs whose episode ends.
+    pub chosen_steps: Option<Tensor>,
+    /// `[N]` consolidation gate.
+    pub gate: Tensor,
+    /// `[N]` 0 for envs starting a new task (their matrix empties).
+    pub keep: Option<Tensor>,
 }
 
 /// The fixed hyperparameters of the Hebbian rule.

@@ -400,64 +400,51 @@ impl Model {
             let base = Tensor::cat(&[emb, belief.shallow_clone()], 1); // [T·N, in − mem]
             let td = prev_h2.as_ref().and_then(|low| level.top_down_input(low));
             let queries = self.memory.as_ref().map(|mem| mem.queries(&obs, belief));
-            let mut mem_state = state.memory.as_ref().map(|ms| memory::MemoryState {
-                epi_keys: ms.epi_keys.shallow_clone(),
-                epi_values: ms.epi_values.shallow_clone(),
-                hebb_keys: ms.hebb_keys.shallow_clone(),
-                hebb_values: ms.hebb_values.shallow_clone(),
-                refs: ms.refs.shallow_clone(),
-                len: ms.len.shallow_clone(),
-                hebb: ms.hebb.shallow_clone(),
-                hebb_written: ms.hebb_written.shallow_clone(),
-            });
-            let mut h3 = h0.shallow_clone();
-            let mut outs = Vec::with_capacity(t_len as usize);
-            let mut reads = Vec::with_capacity(t_len as usize);
-            let mut written = Vec::with_capacity(t_len as usize);
-            for t in 0..t_len {
-                let ti = t as usize;
-                if task_flags[ti] {
-                    h3 = &h3 * keep_task.get(t).reshape([1, -1, 1]);
-                }
-                let mut x1 = base.narrow(0, t * n, n);
-                if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), &queries)
-                {
-                    if epi_flags[ti] {
-                        let ending = epi_end.get(t);
-                        mem.consolidate(ms, &ending);
-                        ms.reset_episode(&(1.0 - &ending));
-                    }
-                    if task_flags[ti] {
-                        ms.reset_task(&keep_task.get(t));
-                    }
-                    let q_t = q.step(t, n);
-                    let read = mem.read(ms, &q_t, &h3, exclusive);
-                    x1 = Tensor::cat(&[x1, read.combined.shallow_clone()], 1);
-                    reads.push(read.combined);
-                }
-                let td_t = td.as_ref().map(|td| td.narrow(0, t * n, n));
-                let proj = level.cell.project(&level.candidates(&x1, td_t.as_ref()));
-                h3 = level.cell.step(&proj, &h3).hidden;
-                let o3 = level.output(&h3);
-                if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), &queries)
-                {
-                    written.push(mem.write(ms, &q.step(t, n), &o3, exclusive));
-                }
-                outs.push(o3);
-            }
-            new_state.controller = Some(h3);
-            new_state.memory = mem_state;
-            controller_out = Some(Tensor::cat(&outs, 0));
-            if let Some(q) = &queries {
+            let mem_state = state.memory.as_ref().map(memory::MemoryState::shallow);
+            let steps = StepContext {
+                level,
+                base: &base,
+                td: td.as_ref(),
+                keep_task: &keep_task,
+                task_flags: &task_flags,
+                epi_flags: &epi_flags,
+                epi_end: &epi_end,
+                n,
+            };
+            // A learner recompute from a task start takes the two-pass route:
+            // the memory's contents depend on past controller outputs only
+            // through `detach`, so one no-grad pass fixes them and a second
+            // pass reads the memory for all steps in a few batched calls.
+            let fresh = task_flags.first().copied().unwrap_or(false)
+                && inputs.task_start.get(0).min().double_value(&[]) == 1.0;
+            let two_pass = !exclusive && gi.requires_grad() && fresh && self.memory.is_some();
+            let pass = if two_pass {
+                let first = tch::no_grad(|| {
+                    self.controller_loop(&steps, queries.as_ref(), mem_state, h0, false, true)
+                });
+                self.controller_second_pass(
+                    &steps,
+                    queries.as_ref().expect("memory queries"),
+                    &first,
+                    h0,
+                    &inputs.episode_start,
+                )
+            } else {
+                self.controller_loop(&steps, queries.as_ref(), mem_state, h0, exclusive, false)
+            };
+            new_state.controller = Some(pass.h3);
+            new_state.memory = pass.memory;
+            controller_out = Some(Tensor::cat(&pass.outs, 0));
+            if let (Some(q), Some(values)) = (&queries, pass.values) {
                 let k = q.epi_key.size()[1];
                 memory_events = Some(MemoryEvents {
                     keys: q.epi_key.reshape([t_len, n, k]),
                     queries: q.epi_query.reshape([t_len, n, -1, k]),
-                    values: Tensor::cat(&written, 0).reshape([t_len, n, -1]),
+                    values: values.reshape([t_len, n, -1]),
                 });
             }
-            if !reads.is_empty() {
-                memory_read = Some(Tensor::cat(&reads, 0));
+            if !pass.reads.is_empty() {
+                memory_read = Some(Tensor::cat(&pass.reads, 0));
             }
         }
 
@@ -483,6 +470,135 @@ impl Model {
             memory_events,
         };
         (output, new_state)
+    }
+
+    /// The controller and memory, step by step. With `record`, also returns
+    /// the Hebbian events (for the second pass).
+    fn controller_loop(
+        &self,
+        cx: &StepContext,
+        queries: Option<&memory::MemoryQueries>,
+        mut mem_state: Option<memory::MemoryState>,
+        h0: &Tensor,
+        exclusive: bool,
+        record: bool,
+    ) -> ControllerPass {
+        let n = cx.n;
+        let t_len = cx.task_flags.len() as i64;
+        let mut h3 = h0.shallow_clone();
+        let mut outs = Vec::with_capacity(t_len as usize);
+        let mut reads = Vec::with_capacity(t_len as usize);
+        let mut written = Vec::with_capacity(t_len as usize);
+        let mut events = Vec::new();
+        for t in 0..t_len {
+            let ti = t as usize;
+            if cx.task_flags[ti] {
+                h3 = &h3 * cx.keep_task.get(t).reshape([1, -1, 1]);
+            }
+            let mut x1 = cx.base.narrow(0, t * n, n);
+            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), queries) {
+                if cx.epi_flags[ti] {
+                    let ending = cx.epi_end.get(t);
+                    if record && mem.hebbian() {
+                        events.push(recorded_consolidation(mem, ms, &ending, t, t_len));
+                    }
+                    mem.consolidate(ms, &ending);
+                    ms.reset_episode(&(1.0 - &ending));
+                }
+                if cx.task_flags[ti] {
+                    if record && t > 0 {
+                        let keep = cx.keep_task.get(t);
+                        events.push(memory::HebbianEvent {
+                            step: t,
+                            chosen_steps: None,
+                            gate: keep.zeros_like(),
+                            keep: Some(keep),
+                        });
+                    }
+                    ms.reset_task(&cx.keep_task.get(t));
+                }
+                let read = mem.read(ms, &q.step(t, n), &h3, exclusive);
+                x1 = Tensor::cat(&[x1, read.combined.shallow_clone()], 1);
+                reads.push(read.combined);
+            }
+            let td_t = cx.td.map(|td| td.narrow(0, t * n, n));
+            let proj = cx
+                .level
+                .cell
+                .project(&cx.level.candidates(&x1, td_t.as_ref()));
+            h3 = cx.level.cell.step(&proj, &h3).hidden;
+            let o3 = cx.level.output(&h3);
+            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), queries) {
+                written.push(mem.write(ms, &q.step(t, n), &o3, exclusive));
+            }
+            outs.push(o3);
+        }
+        let values = (!written.is_empty()).then(|| Tensor::cat(&written, 0));
+        ControllerPass {
+            h3,
+            outs,
+            reads,
+            values,
+            memory: mem_state,
+            events,
+        }
+    }
+
+    /// The second pass of a recompute: memory readouts of every step in
+    /// batched calls from the first pass's (detached) controller outputs, then
+    /// the controller loop with the graph.
+    fn controller_second_pass(
+        &self,
+        cx: &StepContext,
+        q: &memory::MemoryQueries,
+        first: &ControllerPass,
+        h0: &Tensor,
+        episode_start: &Tensor,
+    ) -> ControllerPass {
+        let mem = self.memory.as_ref().expect("memory");
+        let n = cx.n;
+        let t_len = cx.task_flags.len() as i64;
+        let o3_fixed = Tensor::cat(&first.outs, 0); // [T·N, V], no graph
+        let (epi_values, hebb_values) = mem.encode_values(&o3_fixed);
+        let episode = episode_start.cumsum(0, Kind::Float).transpose(0, 1); // [N, T]
+        let (ek, ev) = mem.episodic_tokens(q, &epi_values, &episode, t_len, n);
+        let hebb = mem
+            .hebbian()
+            .then(|| mem.hebbian_tokens(q, &hebb_values, &first.events, t_len, n));
+        let mut h3 = h0.shallow_clone();
+        let mut outs = Vec::with_capacity(t_len as usize);
+        let mut reads = Vec::with_capacity(t_len as usize);
+        for t in 0..t_len {
+            if cx.task_flags[t as usize] {
+                h3 = &h3 * cx.keep_task.get(t).reshape([1, -1, 1]);
+            }
+            let rows = |x: &Tensor| x.narrow(0, t * n, n);
+            let (keys, values) = match &hebb {
+                Some((hk, hv)) => (
+                    Tensor::stack(&[rows(&ek), rows(hk)], 1),
+                    Tensor::stack(&[rows(&ev), rows(hv)], 1),
+                ),
+                None => (rows(&ek).unsqueeze(1), rows(&ev).unsqueeze(1)),
+            };
+            let m = mem.combine_readouts(&h3, &keys, &values);
+            let x1 = Tensor::cat(&[cx.base.narrow(0, t * n, n), m.shallow_clone()], 1);
+            reads.push(m);
+            let td_t = cx.td.map(|td| td.narrow(0, t * n, n));
+            let proj = cx
+                .level
+                .cell
+                .project(&cx.level.candidates(&x1, td_t.as_ref()));
+            h3 = cx.level.cell.step(&proj, &h3).hidden;
+            outs.push(cx.level.output(&h3));
+        }
+        ControllerPass {
+            h3: first.h3.shallow_clone(),
+            outs,
+            reads,
+            values: Some(epi_values),
+            memory: first.memory.as_ref().map(memory::MemoryState::shallow),
+            events: Vec::new(),
+        }
     }
 
     /// Runs one level over all steps; returns the states after each step and
@@ -549,6 +665,72 @@ impl Model {
                 output,
             }
         })
+    }
+}
+
+/// What the controller loop needs besides the memory.
+struct StepContext<'a> {
+    level: &'a BrimLevel,
+    base: &'a Tensor,
+    td: Option<&'a Tensor>,
+    keep_task: &'a Tensor,
+    task_flags: &'a [bool],
+    epi_flags: &'a [bool],
+    epi_end: &'a Tensor,
+    n: i64,
+}
+
+/// What one controller pass produces.
+struct ControllerPass {
+    h3: Tensor,
+    outs: Vec<Tensor>,
+    reads: Vec<Tensor>,
+    values: Option<Tensor>,
+    memory: Option<memory::MemoryState>,
+    events: Vec<memory::HebbianEvent>,
+}
+
+/// The consolidation about to happen at step `t`, as a Hebbian event over
+/// sequence steps: slot i of an ending episode of length H_e is step t − H_e + i.
+fn recorded_consolidation(
+    mem: &Memory,
+    ms: &memory::MemoryState,
+    ending: &Tensor,
+    t: i64,
+    t_len: i64,
+) -> memory::HebbianEvent {
+    let chosen = mem.consolidation_mask(ms); // [N, L]
+    let n = chosen.size()[0];
+    let cap = chosen.size()[1];
+    let chosen_host =
+        Vec::<f32>::try_from(chosen.reshape([-1]).to_device(Device::Cpu)).expect("mask");
+    let len_host = Vec::<f32>::try_from(ms.len.to_device(Device::Cpu)).expect("len");
+    let gate_host =
+        Vec::<f32>::try_from((ending * ms.len.gt(0.0).to_kind(Kind::Float)).to_device(Device::Cpu))
+            .expect("gate");
+    let mut steps = vec![0f32; (n * t_len) as usize];
+    for env in 0..n as usize {
+        if gate_host[env] == 0.0 {
+            continue;
+        }
+        let start = t - len_host[env] as i64;
+        for i in 0..cap as usize {
+            let step = start + i as i64;
+            if chosen_host[env * cap as usize + i] > 0.0 && (0..t_len).contains(&step) {
+                steps[env * t_len as usize + step as usize] = 1.0;
+            }
+        }
+    }
+    let device = ending.device();
+    memory::HebbianEvent {
+        step: t,
+        chosen_steps: Some(
+            Tensor::from_slice(&steps)
+                .reshape([n, t_len])
+                .to_device(device),
+        ),
+        gate: Tensor::from_slice(&gate_host).to_device(device),
+        keep: None,
     }
 }
 

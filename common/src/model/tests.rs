@@ -154,11 +154,12 @@ fn one_step_and_whole_sequence_paths_agree_across_boundaries() {
         let (t_len, n) = (30, 3);
         // Env 0: episodes start at 0, 9, 20. Env 1: a new task at 14.
         // Env 2: episodes of 12 steps (the full capacity), then a task start.
+        // (Episodes never exceed the capacity: it is the env's max_steps.)
         let x = inputs(
             &agent,
             t_len,
             n,
-            &[(9, 0), (20, 0), (5, 1), (12, 2)],
+            &[(9, 0), (20, 0), (5, 1), (22, 1), (12, 2)],
             &[(0, 0), (0, 1), (0, 2), (14, 1), (24, 2)],
         );
         let state = agent.model.initial_state(n, CPU);
