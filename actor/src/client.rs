@@ -109,6 +109,14 @@ pub enum ClientError {
         /// Version received.
         got: u64,
     },
+    /// The learner's run cannot be played by this build (unknown env id,
+    /// weights that do not load into the announced model). Retried: a
+    /// restarted learner may announce another run.
+    #[error("cannot act for this learner: {why}")]
+    Incompatible {
+        /// What does not fit.
+        why: String,
+    },
     /// A trajectory too large for one message; it was not sent and used no
     /// credit (a sampler bug or a too-small `max_message_bytes`).
     #[error("trajectory of {bytes} bytes exceeds the {limit}-byte message limit")]

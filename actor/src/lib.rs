@@ -1,14 +1,64 @@
 //! The actor: steps many MiniGrid tasks with batched no-grad inference and
 //! streams whole-task trajectories to the learner.
 //!
-//! Only the command line exists so far; the gRPC client, sampler and weight
-//! pulls arrive with the distributed-system issue. Running it says so and
-//! exits non-zero rather than pretending to act.
+//! # Layout
+//! - [`client`]: the gRPC client (handshake, credit-respecting sender,
+//!   policy watch, weight download) and reconnecting sessions.
+//! - [`run`]: the acting loop below.
+//!
+//! # The acting loop
+//! Per session (see [`client::run_with_reconnect`]): handshake, build the
+//! model the learner announced in `RunInfo.model_config`, download the
+//! newest weights, then repeat: play one round of `num_envs` whole tasks
+//! with one set of weights ([`Sampler::run_round`]), send the round's tasks
+//! (each send waits for a credit), and only then, at the task boundary,
+//! swap in newer weights if the learner announced a version other than the
+//! one acting. The round runs synchronously on the runtime thread inside
+//! `block_in_place` (libtorch inference is CPU-bound and must not stall the
+//! runtime's IO tasks, which keep reading acks and policy notices on the
+//! other worker); sending is async. Keeping the round and the sends apart
+//! costs a few milliseconds per round on loopback and keeps every task on
+//! one policy version from its first step to its last.
+//!
+//! On a disconnect the session's sampler and unsent tasks are dropped (the
+//! learner never sees a task spanning two sessions), the client backs off
+//! and handshakes again with a new incarnation.
+//!
+//! # Seeds
+//! Training seeds must not overlap between actors. Each actor process
+//! draws from `SeedStream::training(slot, SEED_SLOTS)`: the seeds `≡ slot
+//! (mod 2^24)`, with `slot` = `--seed` when given (reproducible; give each
+//! actor its own), otherwise a hash of the actor id, the pid and the start
+//! time. The stream's position survives reconnects, so a session never
+//! replays seeds of the previous one. Hashed slots collide with
+//! probability about n²/2^25 for n actors (0.03 % for 100); give explicit
+//! `--seed`s for guaranteed disjointness. Each stream holds 2^24 seeds
+//! before it would reach the held-out evaluation range (`EVAL_SEED_BASE` =
+//! 2^48), i.e. 16 M tasks per actor.
 
 pub mod client;
 
-use anyhow::{bail, Result};
+use std::io::Cursor;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
 use clap::Parser;
+use common::minigrid::lookup;
+use common::model::Agent;
+use common::sampler::{Sampler, SeedStream};
+use tch::Device;
+use tokio::sync::watch;
+
+use client::{run_with_reconnect, Backoff, ClientError, Session, SessionConfig};
+
+/// Seed-stream slots: actor `slot` plays the seeds `≡ slot (mod 2^24)`.
+pub const SEED_SLOTS: u64 = 1 << 24;
+/// After a stop signal, a round still playing gets this long before the
+/// process exits anyway (nothing of an actor needs flushing).
+const STOP_GRACE: Duration = Duration::from_secs(10);
 
 /// Command line of `actor`.
 #[derive(Parser, Debug)]
@@ -18,18 +68,259 @@ use clap::Parser;
     about = "BIMRL actor: steps MiniGrid tasks and streams them to a learner"
 )]
 pub struct Args {
-    /// Learner address, e.g. http://127.0.0.1:50051.
+    /// Learner address, e.g. http://127.0.0.1:50051 (https://… with --tls-ca).
     #[arg(long)]
     pub learner_addr: String,
-    /// Environments stepped in one batch.
+    /// Environments stepped in one batch (= tasks per round).
     #[arg(long, default_value_t = 64)]
     pub num_envs: usize,
+    /// Shared secret the learner requires (also BIMRL_AUTH_TOKEN).
+    #[arg(long, env = "BIMRL_AUTH_TOKEN", hide_env_values = true)]
+    pub auth_token: Option<String>,
+    /// PEM CA to verify the learner's TLS certificate (enables TLS; a
+    /// self-signed learner certificate is its own CA).
+    #[arg(long)]
+    pub tls_ca: Option<PathBuf>,
+    /// libtorch intra-op threads of this process.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(i32).range(1..))]
+    pub threads: i32,
+    /// Stable actor name (labels the learner's logs); default hostname-pid.
+    #[arg(long)]
+    pub actor_id: Option<String>,
+    /// Device of inference: cpu or cuda[:N].
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Seed-stream slot in 0..2^24 (default: hashed from id, pid and time);
+    /// give every actor its own for reproducible, disjoint training seeds.
+    #[arg(long)]
+    pub seed: Option<u64>,
 }
 
-/// Runs the actor.
+/// Parses `cpu` / `cuda` / `cuda:N`.
+fn parse_device(name: &str) -> Result<Device> {
+    let cuda = |i| {
+        if tch::Cuda::is_available() {
+            Ok(Device::Cuda(i))
+        } else {
+            bail!("--device {name}: no CUDA device is available to libtorch")
+        }
+    };
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => cuda(0),
+        other => match other.strip_prefix("cuda:").and_then(|i| i.parse().ok()) {
+            Some(i) => cuda(i),
+            None => bail!("unknown device {other:?}: use cpu, cuda or cuda:N"),
+        },
+    }
+}
+
+/// `hostname-pid`.
+fn default_actor_id() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map(|h| h.trim().to_owned())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "actor".to_owned());
+    format!("{host}-{}", std::process::id())
+}
+
+/// The seed slot of this process (see the module doc).
+fn seed_slot(args_seed: Option<u64>, actor_id: &str) -> Result<u64> {
+    if let Some(seed) = args_seed {
+        if seed >= SEED_SLOTS {
+            bail!("--seed {seed} is out of range 0..{SEED_SLOTS}");
+        }
+        return Ok(seed);
+    }
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write(actor_id.as_bytes());
+    h.write_u64(client::new_incarnation());
+    Ok(h.finish() % SEED_SLOTS)
+}
+
+/// What every session shares.
+struct Shared {
+    num_envs: usize,
+    device: Device,
+    /// The seed stream's position, carried from one session to the next.
+    seeds: Mutex<SeedStream>,
+    /// Set by the signal handler; checked between rounds and sends.
+    stop: watch::Receiver<bool>,
+    /// Frames sent (accepted or not), for the log.
+    frames_sent: AtomicU64,
+    /// Set once the loop noticed the stop and returned.
+    done: AtomicBool,
+}
+
+/// Plays rounds on one session until the stop flag or an error.
+async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
+    let Session {
+        mut client,
+        run,
+        mut trajectories,
+        policy,
+        ..
+    } = session;
+    let incompatible = |why: String| ClientError::Incompatible { why };
+    let spec = lookup(&run.env_id).map_err(|e| incompatible(e.to_string()))?;
+    let seed_base = ctx
+        .seeds
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner)
+        .next;
+    let mut agent = Agent::new(&run.model_config, ctx.device, seed_base as i64);
+    let (mut version, blob) = client.fetch_weights(0).await?;
+    agent
+        .vs
+        .load_from_stream(Cursor::new(blob))
+        .map_err(|e| incompatible(format!("weights do not load: {e}")))?;
+    let start_seeds = *ctx.seeds.lock().unwrap_or_else(PoisonError::into_inner);
+    let mut sampler = Sampler::new(
+        &agent.model,
+        spec,
+        run.episodes_per_task as usize,
+        ctx.num_envs,
+        start_seeds,
+        ctx.device,
+    );
+    tracing::info!(version, env = %run.env_id, model = %run.model_config.preset, "acting");
+    let mut stop = ctx.stop.clone();
+    let mut last_log = Instant::now();
+    loop {
+        if *stop.borrow() {
+            return Ok(());
+        }
+        let mut tasks = Vec::with_capacity(ctx.num_envs);
+        tokio::task::block_in_place(|| {
+            sampler.run_round(&agent.model, version, ctx.num_envs, |t| tasks.push(t));
+        });
+        *ctx.seeds.lock().unwrap_or_else(PoisonError::into_inner) = sampler.seeds();
+        for task in tasks {
+            let frames = task.len() as u64;
+            tokio::select! {
+                sent = trajectories.send(task) => { sent?; }
+                _ = stop.wait_for(|s| *s) => return Ok(()),
+            }
+            ctx.frames_sent.fetch_add(frames, Ordering::Relaxed);
+        }
+        let latest = policy.latest_version();
+        if latest != version {
+            let (got, blob) = client.fetch_weights(0).await?;
+            agent
+                .vs
+                .load_from_stream(Cursor::new(blob))
+                .map_err(|e| incompatible(format!("weights do not load: {e}")))?;
+            version = got;
+        }
+        if policy.is_closed() {
+            return Err(ClientError::Closed {
+                stream: "policy watch",
+                status: None,
+            });
+        }
+        if last_log.elapsed() >= Duration::from_secs(10) {
+            let counts = trajectories.counts();
+            tracing::info!(
+                version,
+                frames_sent = ctx.frames_sent.load(Ordering::Relaxed),
+                accepted = counts.accepted,
+                stale = counts.stale,
+                rejected = counts.rejected,
+                "acting"
+            );
+            last_log = Instant::now();
+        }
+    }
+}
+
+/// Runs the actor until SIGINT/SIGTERM (exit 0) or a fatal error.
 pub fn run(args: Args) -> Result<()> {
-    bail!(
-        "the actor cannot connect to {} yet: the actor-learner protocol is not implemented in this build",
-        args.learner_addr
-    )
+    if args.num_envs == 0 {
+        bail!("--num-envs must be at least 1");
+    }
+    let device = parse_device(&args.device)?;
+    tch::set_num_threads(args.threads);
+    let actor_id = args.actor_id.clone().unwrap_or_else(default_actor_id);
+    let slot = seed_slot(args.seed, &actor_id)?;
+    let session = SessionConfig {
+        learner_addr: args.learner_addr.clone(),
+        auth_token: args.auth_token.clone(),
+        tls_ca: args.tls_ca.clone(),
+        actor_id: actor_id.clone(),
+        max_message_bytes: common::wire::DEFAULT_MAX_MESSAGE_BYTES,
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("actor-io")
+        .build()
+        .context("starting the tokio runtime")?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let ctx = Arc::new(Shared {
+        num_envs: args.num_envs,
+        device,
+        seeds: Mutex::new(SeedStream::training(slot, SEED_SLOTS)),
+        stop: stop_rx.clone(),
+        frames_sent: AtomicU64::new(0),
+        done: AtomicBool::new(false),
+    });
+    tracing::info!(%actor_id, seed_slot = slot, learner = %args.learner_addr, "actor starting");
+    let res = runtime.block_on(async {
+        tokio::spawn(handle_signals(stop_tx, ctx.clone()));
+        let mut backoff = Backoff::standard(slot);
+        let ctx_ref: &Shared = &ctx;
+        let mut stop = stop_rx.clone();
+        tokio::select! {
+            res = run_with_reconnect(&session, &mut backoff, |s| play(s, ctx_ref)) => res,
+            _ = stop.wait_for(|s| *s) => Ok(()),
+        }
+    });
+    ctx.done.store(true, Ordering::Relaxed);
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    res.context("acting for the learner")?;
+    tracing::info!(
+        frames_sent = ctx.frames_sent.load(Ordering::Relaxed),
+        "actor stopped"
+    );
+    Ok(())
+}
+
+/// Installs the `tracing` subscriber of the binary: human-readable lines
+/// on stderr, filtered by `RUST_LOG` (default `info`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Sets the stop flag on SIGINT or SIGTERM; exits the process if the
+/// acting loop has not returned within [`STOP_GRACE`].
+async fn handle_signals(stop: watch::Sender<bool>, ctx: Arc<Shared>) {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let Ok(mut term) = signal(SignalKind::terminate()) else {
+            tracing::warn!("cannot listen for SIGTERM");
+            return;
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {},
+            _ = term.recv() => {},
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+    tracing::info!("signal received: stopping after the current round");
+    let _ = stop.send(true);
+    tokio::time::sleep(STOP_GRACE).await;
+    if !ctx.done.load(Ordering::Relaxed) {
+        eprintln!("the current round did not finish in {STOP_GRACE:?}; exiting");
+        std::process::exit(0);
+    }
 }

@@ -43,6 +43,16 @@ impl TaskBuffer {
             .collect()
     }
 
+    /// The tasks held, oldest first (for checkpoints).
+    pub fn iter(&self) -> impl Iterator<Item = &TaskTrajectory> {
+        self.tasks.iter()
+    }
+
+    /// Drops every task (before a checkpoint's tasks are pushed back).
+    pub fn clear(&mut self) {
+        self.tasks.clear();
+    }
+
     /// Tasks held.
     pub fn len(&self) -> usize {
         self.tasks.len()

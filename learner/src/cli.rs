@@ -64,6 +64,23 @@ pub struct Args {
     /// Print the model's module tree with parameter counts and exit.
     #[arg(long)]
     pub describe: bool,
+    /// Write a checkpoint every this many updates (0 = only at shutdown);
+    /// one is always written when training stops.
+    #[arg(long, default_value_t = 10)]
+    pub checkpoint_every: u64,
+    /// Checkpoints kept in the run dir (the newest).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+    pub keep_checkpoints: u64,
+    /// Trajectory queue slots shared by all actors as credits (0 =
+    /// tasks_per_update + 16). More slots let more actors send without
+    /// waiting, but queued tasks age by about slots / tasks_per_update
+    /// versions before they are trained on.
+    #[arg(long, default_value_t = 0)]
+    pub queue_capacity: usize,
+    /// Benchmarking: accept trajectories and drop them without training, so
+    /// the actors are the bottleneck.
+    #[arg(long, hide = true)]
+    pub discard: bool,
 }
 
 /// Parses `cpu` / `cuda` / `cuda:N`.
@@ -175,8 +192,43 @@ pub fn run(args: Args) -> Result<()> {
         }
         return Ok(());
     }
-    bail!(
-        "distributed mode (learner --port {}) is not available in this build; use --in-process",
-        args.port
-    )
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => Some(
+            crate::service::TlsIdentity::from_files(cert, key)
+                .context("loading the TLS identity")?,
+        ),
+        _ => None,
+    };
+    let opts = crate::distributed::DistributedOptions {
+        port: args.port,
+        metrics_port: args.metrics_port,
+        auth_token: args.auth_token.clone(),
+        tls,
+        max_policy_lag: args.max_policy_lag,
+        resume: args.resume,
+        checkpoint_every: args.checkpoint_every,
+        keep_checkpoints: args.keep_checkpoints as usize,
+        discard: args.discard,
+        queue_capacity: args.queue_capacity,
+    };
+    tracing::info!(
+        variant = %cfg.run.variant,
+        env = %cfg.run.env_id,
+        total_frames = cfg.run.total_frames,
+        tasks_per_update = cfg.sampler.tasks_per_update,
+        run_dir = %run_dir.display(),
+        "starting the distributed learner"
+    );
+    crate::distributed::run_distributed(cfg, &run_dir, device, opts)
+}
+
+/// Installs the `tracing` subscriber of the binaries: human-readable lines
+/// on stderr, filtered by `RUST_LOG` (default `info`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
 }

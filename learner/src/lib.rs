@@ -11,13 +11,17 @@
 //! - [`trainer`], [`eval`], [`plot`]: the in-process trainer, held-out evaluation,
 //!   learning-curve PNGs.
 //! - [`service`], [`auth`], [`metrics`]: the gRPC service, token check, Prometheus.
+//! - [`distributed`], [`checkpoint`]: the networked learner (service +
+//!   trainer thread + signals) and its atomic full-state checkpoints.
 //! - [`cli`]: the command line.
 
 pub mod auth;
 pub mod batch;
 pub mod buffer;
+pub mod checkpoint;
 pub mod cli;
 pub mod config;
+pub mod distributed;
 pub mod eval;
 pub mod exploration;
 pub mod losses;
@@ -28,4 +32,4 @@ pub mod service;
 pub mod trainer;
 pub mod update;
 
-pub use cli::{run, Args};
+pub use cli::{init_tracing, run, Args};

@@ -12,6 +12,7 @@
 //! | `bimrl_learner_fps` | gauge | env steps trained on per second, as the trainer measures it |
 //! | `bimrl_loss{name}` | gauge | latest value of each loss term, named by the trainer |
 //! | `bimrl_eval_return{episode}` | gauge | mean evaluation return of episode 1..=N of a task |
+//! | `bimrl_learner_time_share{section}` | gauge | fraction of the trainer thread's wall time spent in `update`, `publish` (weights export + broadcast), `receive` (dequeuing trajectories: transport and waiting for actors), `eval`, `checkpoint` |
 //! | `bimrl_trajectories_received_total` | counter | trajectory messages received (any outcome) |
 //! | `bimrl_trajectories_accepted_total` | counter | trajectories queued for training |
 //! | `bimrl_trajectories_rejected_total{reason}` | counter | malformed trajectories, by fixed reason label |
@@ -58,6 +59,7 @@ pub struct Metrics {
     learner_fps: AtomicF64,
     losses: Mutex<BTreeMap<String, f64>>,
     eval_returns: Mutex<BTreeMap<u32, f64>>,
+    time_share: Mutex<BTreeMap<&'static str, f64>>,
     received_total: AtomicU64,
     accepted_total: AtomicU64,
     rejected_total: Mutex<BTreeMap<&'static str, u64>>,
@@ -116,6 +118,12 @@ impl Metrics {
     /// Sets the mean evaluation return of `episode` (1-based) of a task.
     pub fn set_eval_return(&self, episode: u32, value: f64) {
         lock(&self.eval_returns).insert(episode, value);
+    }
+
+    /// Sets the fraction of the trainer's wall time spent in `section`
+    /// (a fixed label: `update`, `publish`, `receive`, `eval`, `checkpoint`).
+    pub fn set_time_share(&self, section: &'static str, fraction: f64) {
+        lock(&self.time_share).insert(section, fraction);
     }
 
     // ---- written by the service ----
@@ -238,6 +246,18 @@ impl Metrics {
             let _ = writeln!(
                 out,
                 "bimrl_eval_return{{episode=\"{episode}\"}} {}",
+                number(*value)
+            );
+        }
+        let _ = writeln!(
+            out,
+            "# HELP bimrl_learner_time_share Fraction of the trainer's wall time per section.\n# TYPE bimrl_learner_time_share gauge"
+        );
+        for (section, value) in lock(&self.time_share).iter() {
+            let _ = writeln!(
+                out,
+                "bimrl_learner_time_share{{section=\"{}\"}} {}",
+                escape_label(section),
                 number(*value)
             );
         }

@@ -76,29 +76,33 @@ impl Adam {
     /// Scales gradients so their global L2 norm is at most `max`; returns
     /// the norm before clipping.
     pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
-        tch::no_grad(|| {
-            let grads: Vec<Tensor> = self
-                .slots
-                .iter()
-                .map(|s| s.param.grad())
-                .filter(Tensor::defined)
-                .collect();
-            if grads.is_empty() {
-                return 0.0;
+        let grads: Vec<Tensor> = self
+            .slots
+            .iter()
+            .map(|s| s.param.grad())
+            .filter(Tensor::defined)
+            .collect();
+        clip_norm(grads, max)
+    }
+
+    /// Clips each module's gradients to norm `max` on its own, a module
+    /// being the first component of the parameter name (`encoder`,
+    /// `controller`, `policy`, …): each loss trains its own modules, so one
+    /// loss's large gradients must not shrink another's. Returns the largest
+    /// norm before clipping.
+    pub fn clip_grad_norm_per_module(&mut self, max: f64) -> f64 {
+        let mut by_module: BTreeMap<&str, Vec<Tensor>> = BTreeMap::new();
+        for s in &self.slots {
+            let g = s.param.grad();
+            if g.defined() {
+                let module = s.name.split('.').next().unwrap_or("");
+                by_module.entry(module).or_default().push(g);
             }
-            let sq: Vec<Tensor> = grads.iter().map(|g| g.square().sum(Kind::Float)).collect();
-            let norm = Tensor::stack(&sq, 0)
-                .sum(Kind::Float)
-                .sqrt()
-                .double_value(&[]);
-            if norm.is_finite() && norm > max {
-                let scale = max / (norm + 1e-6);
-                for mut g in grads {
-                    let _ = g.g_mul_scalar_(scale);
-                }
-            }
-            norm
-        })
+        }
+        by_module
+            .into_values()
+            .map(|grads| clip_norm(grads, max))
+            .fold(0.0, f64::max)
     }
 
     /// One Adam step on every parameter with a gradient.
@@ -157,6 +161,26 @@ impl Adam {
             Ok(())
         })
     }
+}
+
+fn clip_norm(grads: Vec<Tensor>, max: f64) -> f64 {
+    tch::no_grad(|| {
+        if grads.is_empty() {
+            return 0.0;
+        }
+        let sq: Vec<Tensor> = grads.iter().map(|g| g.square().sum(Kind::Float)).collect();
+        let norm = Tensor::stack(&sq, 0)
+            .sum(Kind::Float)
+            .sqrt()
+            .double_value(&[]);
+        if norm.is_finite() && norm > max {
+            let scale = max / (norm + 1e-6);
+            for mut g in grads {
+                let _ = g.g_mul_scalar_(scale);
+            }
+        }
+        norm
+    })
 }
 
 /// Linear annealing factor `1 − update/total` (never below 0).

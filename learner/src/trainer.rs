@@ -10,12 +10,13 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use common::minigrid::lookup;
+use common::rollout::TaskTrajectory;
 use common::sampler::{Sampler, SeedStream, TaskSummary};
 use tch::Device;
 
 use crate::config::TrainConfig;
 use crate::eval::{evaluate, EvalResult};
-use crate::update::Learner;
+use crate::update::{Learner, UpdateStats};
 
 /// One row of the learning curve.
 #[derive(Clone, Debug)]
@@ -84,12 +85,7 @@ pub fn train_in_process(
             cfg.sampler.tasks_per_update,
             |t| tasks.push(t),
         );
-        let mut train_returns = vec![0.0; episodes];
-        for t in &tasks {
-            for (k, r) in TaskSummary::of(t).returns.iter().enumerate().take(episodes) {
-                train_returns[k] += r / tasks.len() as f64;
-            }
-        }
+        let train_returns = train_returns(&tasks, episodes);
         let stats = learner.update(&tasks);
         let secs = start.elapsed().as_secs_f64();
         let fps = learner.frames as f64 / secs.max(1e-9);
@@ -113,34 +109,22 @@ pub fn train_in_process(
             });
             last_eval = Some(e);
         }
-        let s = |k: &str| stats.get(k).copied().unwrap_or(f64::NAN);
-        let ev = last_eval.as_ref();
-        let er = |k: usize| {
-            ev.and_then(|e| e.returns.get(k).copied())
-                .unwrap_or(f64::NAN)
-        };
-        writeln!(
-            csv,
-            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}",
+        write_csv_row(
+            &mut csv,
             learner.frames,
             learner.updates,
             fps,
-            train_returns.first().copied().unwrap_or(0.0),
-            train_returns.last().copied().unwrap_or(0.0),
-            er(0),
-            er(1),
-            er(2),
-            er(episodes - 1),
-            ev.and_then(|e| e.success.last().copied()).unwrap_or(f64::NAN),
-            s("losses/total"),
-            s("losses/policy"),
-            s("losses/value"),
-            s("losses/entropy"),
-            s("losses/elbo_state"),
-            s("losses/elbo_kl"),
-            s("losses/value_prediction"),
-            s("losses/memory_retrieval"),
+            &train_returns,
+            last_eval.as_ref(),
+            &stats,
         )?;
+        let s = |k: &str| stats.get(k).copied().unwrap_or(f64::NAN);
+        let er = |k: usize| {
+            last_eval
+                .as_ref()
+                .and_then(|e| e.returns.get(k).copied())
+                .unwrap_or(f64::NAN)
+        };
         csv.flush()?;
         log(&format!(
             "update {:>5}  frames {:>9}  {:>7.0} fps  train ep1 {:.3} ep{} {:.3}  eval ep{} {:.3}  loss {:.4}",
@@ -167,6 +151,58 @@ pub fn train_in_process(
         curve,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// Mean extrinsic return of each episode over `tasks` (`episodes` long).
+pub fn train_returns(tasks: &[TaskTrajectory], episodes: usize) -> Vec<f64> {
+    let mut returns = vec![0.0; episodes];
+    for t in tasks {
+        for (k, r) in TaskSummary::of(t).returns.iter().enumerate().take(episodes) {
+            returns[k] += r / tasks.len() as f64;
+        }
+    }
+    returns
+}
+
+/// Writes one `metrics.csv` row (columns of [`CSV_HEADER`]); evaluation
+/// columns are NaN before the first evaluation.
+pub fn write_csv_row(
+    csv: &mut impl Write,
+    frames: u64,
+    updates: u64,
+    fps: f64,
+    train_returns: &[f64],
+    eval: Option<&EvalResult>,
+    stats: &UpdateStats,
+) -> std::io::Result<()> {
+    let s = |k: &str| stats.get(k).copied().unwrap_or(f64::NAN);
+    let er = |k: usize| {
+        eval.and_then(|e| e.returns.get(k).copied())
+            .unwrap_or(f64::NAN)
+    };
+    let last = train_returns.len().max(1) - 1;
+    writeln!(
+        csv,
+        "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}",
+        frames,
+        updates,
+        fps,
+        train_returns.first().copied().unwrap_or(0.0),
+        train_returns.last().copied().unwrap_or(0.0),
+        er(0),
+        er(1),
+        er(2),
+        er(last),
+        eval.and_then(|e| e.success.last().copied()).unwrap_or(f64::NAN),
+        s("losses/total"),
+        s("losses/policy"),
+        s("losses/value"),
+        s("losses/entropy"),
+        s("losses/elbo_state"),
+        s("losses/elbo_kl"),
+        s("losses/value_prediction"),
+        s("losses/memory_retrieval"),
+    )
 }
 
 /// The default run dir for a variant and env.

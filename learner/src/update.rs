@@ -222,7 +222,9 @@ impl Learner {
         self.updates
     }
 
-    fn apply_schedules(&mut self) {
+    /// Sets every learning rate for the current update count (call after
+    /// restoring a checkpoint).
+    pub fn apply_schedules(&mut self) {
         let o = &self.cfg.optim;
         let frac = if o.anneal_lr {
             linear_anneal(self.updates, self.cfg.total_updates())
@@ -674,8 +676,9 @@ impl Learner {
         self.opt_heads.zero_grad();
         loss.backward();
         let max = self.cfg.ppo.max_grad_norm;
-        stats.insert("losses/grad_norm", self.opt.clip_grad_norm(max));
-        self.opt_heads.clip_grad_norm(max);
+        // Per module: the encoder's ELBO gradients must not shrink PPO's.
+        stats.insert("losses/grad_norm", self.opt.clip_grad_norm_per_module(max));
+        self.opt_heads.clip_grad_norm_per_module(max);
         self.opt.step();
         self.opt_heads.step();
         stats
@@ -733,4 +736,143 @@ fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
         .map(|v| v.iter().map(|&e| e as f32).collect())
         .collect();
     per_task_to_tensor(&ids, batch.t_len, device).to_kind(Kind::Int64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use common::minigrid::lookup;
+    use common::sampler::{Sampler, SeedStream};
+
+    fn tiny(variant: &str, env: &str) -> TrainConfig {
+        let text = format!(
+            "[run]\nenv_id = {env:?}\ntotal_frames = 10000\n[sampler]\nnum_envs = 3\ntasks_per_update = 3\n\
+             [ppo]\nminibatches = 1\nepochs = 1\n[elbo]\nelbo_times = 4\ndecode_times = 4\nbuffer_tasks_per_minibatch = 1\n\
+             [value_prediction]\ntimes = 4\ndecode_times = 4\n[eval]\ntasks = 2\n"
+        );
+        TrainConfig::resolve(variant, Some(&text)).expect("config")
+    }
+
+    fn collect(learner: &Learner, n: usize) -> Vec<TaskTrajectory> {
+        let spec = lookup(&learner.cfg.run.env_id).expect("env");
+        let mut sampler = Sampler::new(
+            &learner.agent.model,
+            spec,
+            learner.cfg.run.episodes_per_task,
+            n,
+            SeedStream::training(0, 1),
+            Device::Cpu,
+        );
+        let mut tasks = Vec::new();
+        sampler.run_round(&learner.agent.model, learner.version(), n, |t| {
+            tasks.push(t)
+        });
+        tasks
+    }
+
+    #[test]
+    fn recomputed_log_probs_equal_the_behaviour_ones_with_unchanged_weights() {
+        // Short episodes (DoorKey truncates at 250, random play ends some
+        // early) so tasks differ in length and cross episode boundaries.
+        for variant in ["bimrl", "rl2"] {
+            let learner = Learner::new(tiny(variant, "MiniGrid-MultiRoom-N2-S4-v0"), Device::Cpu)
+                .expect("learner");
+            let tasks = collect(&learner, 3);
+            let refs: Vec<&TaskTrajectory> = tasks.iter().collect();
+            let batch = TaskBatch::new(&refs, learner.agent.config().encoder.latent, Device::Cpu);
+            // With the graph (the learner's recompute path, two-pass memory).
+            let out = learner.forward(&batch.inputs, batch.b);
+            let logp = action_log_probs(&out.logits, &batch.actions);
+            let ratio: Tensor =
+                (logp - &batch.behaviour_log_probs).exp() * &batch.valid + (1.0 - &batch.valid);
+            let worst = (ratio - 1.0).abs().max().double_value(&[]);
+            assert!(worst < 1e-5, "{variant}: ratio off by {worst}");
+            let values = (&out.values - &batch.behaviour_values).abs() * &batch.valid;
+            assert!(
+                values.max().double_value(&[]) < 1e-5,
+                "{variant}: values differ"
+            );
+        }
+    }
+
+    #[test]
+    fn every_variant_runs_an_update_with_finite_losses() {
+        for variant in common::model::PRESETS {
+            let mut learner =
+                Learner::new(tiny(variant, "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
+            for _ in 0..2 {
+                let tasks = collect(&learner, 3);
+                let stats = learner.update(&tasks);
+                assert!(stats.contains_key("losses/policy"), "{variant}: {stats:?}");
+                for (k, v) in &stats {
+                    assert!(v.is_finite(), "{variant}: {k} = {v}");
+                }
+            }
+            assert_eq!(learner.version(), 2);
+        }
+    }
+
+    #[test]
+    fn retrieval_loss_falls_when_trained_alone_on_a_fixed_batch() {
+        let learner =
+            Learner::new(tiny("bimrl", "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
+        let tasks = collect(&learner, 2);
+        let refs: Vec<&TaskTrajectory> = tasks.iter().collect();
+        let batch = TaskBatch::new(&refs, learner.agent.config().encoder.latent, Device::Cpu);
+        let mem = learner.agent.model.memory.as_ref().expect("memory");
+        let params: Vec<(String, Tensor, usize)> = learner
+            .agent
+            .vs
+            .variables()
+            .into_iter()
+            .filter(|(n, t)| n.starts_with("memory.episodic") && t.requires_grad())
+            .map(|(n, t)| (n, t, 0))
+            .collect();
+        let mut opt = Adam::new(params, 0.9, 0.999, 1e-8);
+        opt.set_lr(0, 3e-3);
+        let times = Tensor::from_slice(&[1i64, 5, 9, 13, 2, 6, 10, 14]).reshape([2, 4]);
+        let episode = episode_ids(&batch, Device::Cpu);
+        let mut losses = Vec::new();
+        for _ in 0..60 {
+            let out = learner.forward(&batch.inputs, batch.b);
+            let events = out.memory_events.as_ref().expect("events");
+            let loss = retrieval_loss(mem, events, &episode, &batch.valid, &times);
+            losses.push(loss.double_value(&[]));
+            opt.zero_grad();
+            loss.backward();
+            opt.step();
+        }
+        assert!(
+            losses[59] < losses[0] * 0.5,
+            "retrieval loss {} → {}",
+            losses[0],
+            losses[59]
+        );
+    }
+
+    #[test]
+    fn decode_pairs_point_inside_their_task() {
+        let mut rng = SplitMix64::for_seed(1);
+        // Two tasks of lengths 3 and 5 in a B = 2 batch, 3 horizons, offset 1.
+        let pairs =
+            sample_pairs(&mut rng, &[3, 5], &[0, 1], 2, 4, 4, 3, 1, Device::Cpu).expect("pairs");
+        let rows = Vec::<i64>::try_from(pairs.rows.reshape([-1])).expect("rows");
+        let valid = Vec::<f32>::try_from(pairs.valid.reshape([-1])).expect("valid");
+        let latent = Vec::<i64>::try_from(&pairs.latent_rows).expect("latent");
+        assert_eq!(latent.len(), 32);
+        for (p, chunk) in rows.chunks(3).enumerate() {
+            let task = (latent[p] % 2) as usize;
+            let len = [3, 5][task];
+            for (i, &r) in chunk.iter().enumerate() {
+                assert_eq!(r as usize % 2, task, "pair {p} leaves its task");
+                let t = r as usize / 2;
+                assert!(t < len);
+                // Consecutive horizons step forward until they hit the end.
+                if i > 0 && valid[p * 3 + i] > 0.0 {
+                    assert_eq!(t, chunk[i - 1] as usize / 2 + 1);
+                }
+            }
+        }
+        assert!(valid.contains(&0.0) && valid.contains(&1.0));
+    }
 }

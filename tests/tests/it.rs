@@ -2,9 +2,16 @@
 //! is expensive, so cross-crate tests share it).
 //!
 //! - `cli`: the thin binaries' command lines.
+//! - `learning`: in-process BIMRL learns MiniGrid-Empty-5x5 (held-out episode 4 ≥ 0.8).
 //! - `tidy`: repository-wide style rules that a compiler does not check.
 //! - `net`: the actor's client against the learner's service over loopback.
+//! - `checkpoint`: the learner's full-state checkpoints (save, load, prune).
+//! - `distributed`: the real `learner` and `actor` binaries as child
+//!   processes (training, actor loss, learner restart, hostile requests).
 
+mod checkpoint;
+mod distributed;
+mod learning;
 mod net;
 
 mod cli {

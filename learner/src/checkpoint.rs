@@ -1,0 +1,343 @@
+//! Checkpoints of the FULL training state, so that a resumed run continues
+//! where it stopped: agent weights (running-norm buffers included), decoder
+//! and RND weights, both optimisers' moments and step counts, the counters
+//! (updates = policy version, frames), the learner's RNG, the VAE task
+//! buffer, the run id and the resolved config.
+//!
+//! Layout of one checkpoint, `RUN_DIR/ckpt-<updates>/`:
+//!
+//! | file | content |
+//! |---|---|
+//! | `agent.safetensors` | every variable of the agent's VarStore |
+//! | `decoders.safetensors` | decoder weights (absent when there are none) |
+//! | `rnd_predictor.safetensors`, `rnd_target.safetensors` | RND nets (BeBold, HyperX) |
+//! | `opt.safetensors`, `opt_heads.safetensors` | `Adam::state()` of both optimisers |
+//! | `buffer.bin` | the task buffer: length-prefixed protobuf `rl.v1.Trajectory`s |
+//! | `config.toml` | the resolved `TrainConfig` |
+//! | `meta.json` | format version, run id, updates, frames, RNG state |
+//!
+//! Atomicity: everything is written into `ckpt-<updates>.tmp/`, each file
+//! fsynced, then the directory is renamed to `ckpt-<updates>/` and the run
+//! dir fsynced. A crash leaves at worst a `*.tmp` directory, which loading
+//! ignores and the next save removes. `meta.json` is written last, so a
+//! directory without it is never complete.
+//!
+//! Not saved, on purpose: the actors' sampler state (seed streams live with
+//! the actors) and the service's connections.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use common::minigrid::splitmix::SplitMix64;
+use common::rollout::TaskTrajectory;
+use common::wire::{pb, TrajectoryShape};
+use prost::Message as _;
+use tch::{nn, Tensor};
+
+use crate::update::Learner;
+
+/// Bumped whenever the checkpoint layout changes incompatibly.
+pub const CHECKPOINT_FORMAT_VERSION: u32 = 1;
+/// Name prefix of checkpoint directories.
+const PREFIX: &str = "ckpt-";
+/// Suffix of checkpoints being written.
+const TMP_SUFFIX: &str = ".tmp";
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A file operation failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// libtorch could not save or load tensors.
+    #[error("{path}: {source}")]
+    Torch {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: tch::TchError,
+    },
+    /// The checkpoint is not one this build can read.
+    #[error("{path}: {why}")]
+    Invalid {
+        /// The checkpoint directory.
+        path: PathBuf,
+        /// What is wrong.
+        why: String,
+    },
+}
+
+/// What `meta.json` holds.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CheckpointMeta {
+    /// [`CHECKPOINT_FORMAT_VERSION`] of the writer.
+    pub format_version: u32,
+    /// The run id actors see in the handshake (stable across resumes).
+    pub run_id: String,
+    /// Updates done (= the policy version of the saved weights).
+    pub updates: u64,
+    /// Frames trained on.
+    pub frames: u64,
+    /// State of the learner's SplitMix64 stream.
+    pub rng_state: u64,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+fn torch(path: &Path) -> impl FnOnce(tch::TchError) -> CheckpointError + '_ {
+    move |source| CheckpointError::Torch {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// fsyncs a file or directory.
+fn sync(path: &Path) -> Result<(), CheckpointError> {
+    File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(io(path))
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut file = File::create(path).map_err(io(path))?;
+    file.write_all(bytes).map_err(io(path))?;
+    file.sync_all().map_err(io(path))
+}
+
+fn save_vs(vs: &nn::VarStore, path: &Path) -> Result<(), CheckpointError> {
+    if vs.variables().is_empty() {
+        return Ok(());
+    }
+    vs.save(path).map_err(torch(path))?;
+    sync(path)
+}
+
+fn load_vs(vs: &mut nn::VarStore, path: &Path) -> Result<(), CheckpointError> {
+    if vs.variables().is_empty() {
+        return Ok(());
+    }
+    vs.load(path).map_err(torch(path))
+}
+
+fn save_tensors(named: &[(String, Tensor)], path: &Path) -> Result<(), CheckpointError> {
+    Tensor::write_safetensors(named, path).map_err(torch(path))?;
+    sync(path)
+}
+
+fn load_tensors(path: &Path) -> Result<BTreeMap<String, Tensor>, CheckpointError> {
+    Ok(Tensor::read_safetensors(path)
+        .map_err(torch(path))?
+        .into_iter()
+        .collect())
+}
+
+/// The checkpoint directory of `updates` inside `run_dir`.
+pub fn checkpoint_dir(run_dir: &Path, updates: u64) -> PathBuf {
+    run_dir.join(format!("{PREFIX}{updates}"))
+}
+
+/// Complete checkpoints in `run_dir`, oldest first (`*.tmp` and anything
+/// else ignored).
+pub fn list(run_dir: &Path) -> Vec<(u64, PathBuf)> {
+    let Ok(entries) = std::fs::read_dir(run_dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<(u64, PathBuf)> = entries
+        .filter_map(Result::ok)
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let updates = name.strip_prefix(PREFIX)?.parse::<u64>().ok()?;
+            let path = e.path();
+            path.join("meta.json").is_file().then_some((updates, path))
+        })
+        .collect();
+    found.sort();
+    found
+}
+
+/// The newest complete checkpoint in `run_dir`, if any.
+pub fn latest(run_dir: &Path) -> Option<PathBuf> {
+    list(run_dir).pop().map(|(_, p)| p)
+}
+
+/// Writes `learner`'s full state as `run_dir/ckpt-<updates>/` (atomically),
+/// then keeps only the newest `keep` checkpoints (`keep` ≥ 1). Returns the
+/// checkpoint's directory.
+pub fn save(
+    learner: &Learner,
+    run_id: &str,
+    run_dir: &Path,
+    keep: usize,
+) -> Result<PathBuf, CheckpointError> {
+    let done = checkpoint_dir(run_dir, learner.updates);
+    let tmp = run_dir.join(format!("{PREFIX}{}{TMP_SUFFIX}", learner.updates));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    save_vs(&learner.agent.vs, &tmp.join("agent.safetensors"))?;
+    save_vs(&learner.decoders_vs, &tmp.join("decoders.safetensors"))?;
+    if let Some(rnd) = &learner.rnd {
+        save_vs(&rnd.predictor_vs, &tmp.join("rnd_predictor.safetensors"))?;
+        save_vs(&rnd.target_vs, &tmp.join("rnd_target.safetensors"))?;
+    }
+    save_tensors(&learner.opt.state(), &tmp.join("opt.safetensors"))?;
+    save_tensors(
+        &learner.opt_heads.state(),
+        &tmp.join("opt_heads.safetensors"),
+    )?;
+    let mut buffer = Vec::new();
+    for task in learner.buffer.iter() {
+        pb::Trajectory::from(task)
+            .encode_length_delimited(&mut buffer)
+            .expect("a Vec grows as needed");
+    }
+    write_synced(&tmp.join("buffer.bin"), &buffer)?;
+    write_synced(&tmp.join("config.toml"), learner.cfg.to_toml().as_bytes())?;
+    let meta = CheckpointMeta {
+        format_version: CHECKPOINT_FORMAT_VERSION,
+        run_id: run_id.to_owned(),
+        updates: learner.updates,
+        frames: learner.frames,
+        rng_state: learner.rng.state(),
+    };
+    let json = serde_json::to_string_pretty(&meta).expect("meta serialises");
+    write_synced(&tmp.join("meta.json"), json.as_bytes())?;
+    sync(&tmp)?;
+    if done.exists() {
+        // The same update saved twice (e.g. a periodic save, then shutdown).
+        std::fs::remove_dir_all(&done).map_err(io(&done))?;
+    }
+    std::fs::rename(&tmp, &done).map_err(io(&done))?;
+    sync(run_dir)?;
+    prune(run_dir, keep.max(1))?;
+    Ok(done)
+}
+
+/// Removes all but the newest `keep` complete checkpoints, and leftover
+/// `*.tmp` directories of earlier crashes.
+pub fn prune(run_dir: &Path, keep: usize) -> Result<(), CheckpointError> {
+    let all = list(run_dir);
+    let excess = all.len().saturating_sub(keep);
+    for (_, path) in &all[..excess] {
+        std::fs::remove_dir_all(path).map_err(io(path))?;
+    }
+    if let Ok(entries) = std::fs::read_dir(run_dir) {
+        for e in entries.filter_map(Result::ok) {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with(PREFIX) && name.ends_with(TMP_SUFFIX) {
+                let path = e.path();
+                std::fs::remove_dir_all(&path).map_err(io(&path))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Reads `meta.json` of a checkpoint.
+pub fn read_meta(dir: &Path) -> Result<CheckpointMeta, CheckpointError> {
+    let path = dir.join("meta.json");
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let meta: CheckpointMeta =
+        serde_json::from_str(&text).map_err(|e| CheckpointError::Invalid {
+            path: dir.to_owned(),
+            why: format!("meta.json: {e}"),
+        })?;
+    if meta.format_version != CHECKPOINT_FORMAT_VERSION {
+        return Err(CheckpointError::Invalid {
+            path: dir.to_owned(),
+            why: format!(
+                "checkpoint format {} (this build reads {CHECKPOINT_FORMAT_VERSION})",
+                meta.format_version
+            ),
+        });
+    }
+    Ok(meta)
+}
+
+/// Loads the checkpoint in `dir` into `learner`, which must have been built
+/// from the same config (checked field by field against `config.toml`,
+/// except the frame budget, which a resumed run may extend). Returns the
+/// checkpoint's meta (run id, counters).
+pub fn load(dir: &Path, learner: &mut Learner) -> Result<CheckpointMeta, CheckpointError> {
+    let invalid = |why: String| CheckpointError::Invalid {
+        path: dir.to_owned(),
+        why,
+    };
+    let meta = read_meta(dir)?;
+    let cfg_path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&cfg_path).map_err(io(&cfg_path))?;
+    let mut saved: crate::config::TrainConfig =
+        toml::from_str(&text).map_err(|e| invalid(format!("config.toml: {e}")))?;
+    saved.run.total_frames = learner.cfg.run.total_frames;
+    if saved.model_config().ok() != learner.cfg.model_config().ok() {
+        return Err(invalid(format!(
+            "saved for variant {} on {}, not {} on {}",
+            saved.run.variant, saved.run.env_id, learner.cfg.run.variant, learner.cfg.run.env_id
+        )));
+    }
+    load_vs(&mut learner.agent.vs, &dir.join("agent.safetensors"))?;
+    load_vs(&mut learner.decoders_vs, &dir.join("decoders.safetensors"))?;
+    if let Some(rnd) = learner.rnd.as_mut() {
+        load_vs(
+            &mut rnd.predictor_vs,
+            &dir.join("rnd_predictor.safetensors"),
+        )?;
+        load_vs(&mut rnd.target_vs, &dir.join("rnd_target.safetensors"))?;
+    }
+    for (name, opt) in [
+        ("opt.safetensors", &mut learner.opt),
+        ("opt_heads.safetensors", &mut learner.opt_heads),
+    ] {
+        let path = dir.join(name);
+        opt.load_state(&load_tensors(&path)?)
+            .map_err(|why| invalid(format!("{name}: {why}")))?;
+    }
+    let path = dir.join("buffer.bin");
+    let mut bytes = Vec::new();
+    File::open(&path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .map_err(io(&path))?;
+    let model_cfg = learner
+        .cfg
+        .model_config()
+        .map_err(|e| invalid(e.to_string()))?;
+    let shape = TrajectoryShape {
+        latent: model_cfg.encoder.latent as usize,
+        horizon: learner.cfg.horizon(),
+    };
+    let mut tasks = Vec::new();
+    let mut rest = bytes.as_slice();
+    while !rest.is_empty() {
+        let msg = pb::Trajectory::decode_length_delimited(&mut rest)
+            .map_err(|e| invalid(format!("buffer.bin: {e}")))?;
+        tasks.push(
+            TaskTrajectory::try_from((msg, shape))
+                .map_err(|e| invalid(format!("buffer.bin: {e}")))?,
+        );
+    }
+    learner.buffer.clear();
+    for task in tasks {
+        learner.buffer.push(task);
+    }
+    learner.updates = meta.updates;
+    learner.frames = meta.frames;
+    learner.rng = SplitMix64::from_state(meta.rng_state);
+    // Learning rates follow the restored update count, not update 0.
+    learner.apply_schedules();
+    Ok(meta)
+}

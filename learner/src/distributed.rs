@@ -1,0 +1,612 @@
+//! The distributed learner: the gRPC service actors connect to, the
+//! Prometheus endpoint, and the trainer thread that turns accepted tasks into
+//! updates and publishes every new version of the weights.
+//!
+//! Threads: a small tokio runtime runs the service, the metrics server and
+//! the signal handler; the trainer runs on its own std thread (libtorch work
+//! must not block the runtime) and reaches the service only through the two
+//! channels of [`Channels`]: it publishes on the `watch` sender and dequeues
+//! from the bounded `mpsc` receiver. The trainer builds the [`Learner`]
+//! itself (resuming from the newest checkpoint with `--resume`) and hands the
+//! first snapshot back before anything is served, so actors never see a
+//! version that was not trained.
+//!
+//! Shutdown: SIGINT or SIGTERM sets the stop flag; the trainer finishes the
+//! update in progress (a half-collected batch is dropped), writes the final
+//! checkpoint and returns; then the service turns NOT_SERVING, ends its
+//! streams and the process exits 0. Reaching the frame budget takes the same
+//! path. A second signal exits at once (130).
+//!
+//! Versions: the policy version is `Learner::updates`, which checkpoints
+//! restore, so versions stay monotonic across a stop and `--resume`.
+
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc as std_mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context, Result};
+use common::minigrid::lookup;
+use common::model::Agent;
+use tch::Device;
+use tokio::net::TcpListener;
+use tokio::runtime::Handle;
+use tokio::sync::{mpsc, watch};
+
+use crate::checkpoint;
+use crate::config::TrainConfig;
+use crate::eval::{evaluate, EvalResult};
+use crate::metrics::{serve_metrics, Metrics};
+use crate::service::{
+    serve, Channels, PolicySnapshot, ServiceConfig, Submitted, TlsIdentity, DEFAULT_INITIAL_CREDITS,
+};
+use crate::trainer::{train_returns, write_csv_row, CurvePoint, CSV_HEADER};
+use crate::update::Learner;
+
+/// How long the trainer waits on an empty queue before it looks at the stop
+/// flag again.
+const RECV_POLL: Duration = Duration::from_millis(200);
+
+/// What the distributed learner needs beyond the training config (all from
+/// the command line).
+#[derive(Clone, Debug)]
+pub struct DistributedOptions {
+    /// Port of the gRPC service on all interfaces (0 = any free port; the
+    /// bound address is printed as `listening on ADDR` and written to
+    /// `RUN_DIR/learner.addr`).
+    pub port: u16,
+    /// Port of the metrics endpoint (0 = any free port, printed as
+    /// `metrics on ADDR` and written to `RUN_DIR/metrics.addr`).
+    pub metrics_port: Option<u16>,
+    /// Bearer token actors must present.
+    pub auth_token: Option<String>,
+    /// TLS identity of the service (`None` = plaintext).
+    pub tls: Option<TlsIdentity>,
+    /// Versions a trajectory may lag behind the learner (at arrival).
+    pub max_policy_lag: u64,
+    /// Resume from the newest checkpoint of the run dir (fresh if none).
+    pub resume: bool,
+    /// Write a checkpoint every this many updates (0 = only at the end).
+    pub checkpoint_every: u64,
+    /// Checkpoints kept (the newest).
+    pub keep_checkpoints: usize,
+    /// Accept and drop trajectories without training (actor benchmarks).
+    pub discard: bool,
+    /// Trajectory queue slots (the credit pool of all actors); 0 picks
+    /// `tasks_per_update + 16`.
+    pub queue_capacity: usize,
+}
+
+/// What the trainer thread reports once its learner exists.
+struct Ready {
+    snapshot: PolicySnapshot,
+    run_id: String,
+    updates: u64,
+    frames: u64,
+}
+
+/// Seconds the trainer thread spent per section since it started.
+#[derive(Debug, Default)]
+struct SectionTimes {
+    receive: f64,
+    update: f64,
+    publish: f64,
+    eval: f64,
+    checkpoint: f64,
+}
+
+impl SectionTimes {
+    fn report(&self, metrics: &Metrics, wall: f64) {
+        let wall = wall.max(1e-9);
+        for (name, secs) in [
+            ("receive", self.receive),
+            ("update", self.update),
+            ("publish", self.publish),
+            ("eval", self.eval),
+            ("checkpoint", self.checkpoint),
+        ] {
+            metrics.set_time_share(name, secs / wall);
+        }
+    }
+}
+
+/// A run id for a fresh run: the variant, the env and the start time.
+fn fresh_run_id(cfg: &TrainConfig) -> String {
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    format!("{}-{}-{secs}", cfg.run.variant, cfg.run.env_id)
+}
+
+/// The acting weights as one in-memory blob (every variable of the agent's
+/// VarStore, running-norm buffers included, in libtorch's stream format);
+/// actors load it with `VarStore::load_from_stream`.
+pub fn export_weights(agent: &Agent) -> Result<Vec<u8>> {
+    let mut blob = Vec::new();
+    agent
+        .vs
+        .save_to_stream(&mut blob)
+        .context("exporting the weights")?;
+    Ok(blob)
+}
+
+/// Writes `text` to `path` through a temporary file and a rename, so a
+/// reader never sees half a line.
+fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+/// Resolves when the stop flag turns true (or its sender is gone).
+async fn stopped(mut stop: watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
+}
+
+/// Sets the stop flag on SIGINT or SIGTERM; a second signal exits at once.
+async fn handle_signals(stop: Arc<watch::Sender<bool>>) {
+    #[cfg(unix)]
+    let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(term) => term,
+        Err(err) => {
+            tracing::warn!(error = %err, "cannot listen for SIGTERM");
+            return;
+        }
+    };
+    for count in 0.. {
+        #[cfg(unix)]
+        let signalled = tokio::select! {
+            res = tokio::signal::ctrl_c() => res.is_ok(),
+            got = term.recv() => got.is_some(),
+        };
+        #[cfg(not(unix))]
+        let signalled = tokio::signal::ctrl_c().await.is_ok();
+        if !signalled {
+            return;
+        }
+        if count > 0 {
+            eprintln!("second signal: exiting without a final checkpoint");
+            std::process::exit(130);
+        }
+        tracing::info!("signal received: finishing the current update, then checkpointing");
+        let _ = stop.send(true);
+    }
+}
+
+/// Runs the distributed learner until the frame budget is reached or a
+/// signal stops it.
+pub fn run_distributed(
+    cfg: TrainConfig,
+    run_dir: &Path,
+    device: Device,
+    opts: DistributedOptions,
+) -> Result<()> {
+    std::fs::create_dir_all(run_dir)
+        .with_context(|| format!("creating run dir {}", run_dir.display()))?;
+    write_atomic(&run_dir.join("config.toml"), &cfg.to_toml())?;
+    let model_cfg = cfg.model_config()?;
+    let capacity = if opts.queue_capacity == 0 {
+        cfg.sampler.tasks_per_update + 16
+    } else {
+        opts.queue_capacity
+    };
+    let metrics = Arc::new(Metrics::new());
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let stop_tx = Arc::new(stop_tx);
+    let (traj_tx, traj_rx) = mpsc::channel::<Submitted>(capacity);
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("learner-io")
+        .build()
+        .context("starting the tokio runtime")?;
+
+    // The trainer builds (or resumes) the learner, reports the first
+    // snapshot, then trains.
+    let (ready_tx, ready_rx) = std_mpsc::channel::<Result<Ready>>();
+    let (policy_tx_slot, policy_tx_rx) = std_mpsc::channel::<watch::Sender<Arc<PolicySnapshot>>>();
+    let trainer = {
+        let cfg = cfg.clone();
+        let run_dir = run_dir.to_owned();
+        let metrics = metrics.clone();
+        let stop = stop_rx.clone();
+        let handle = runtime.handle().clone();
+        let opts = opts.clone();
+        std::thread::Builder::new()
+            .name("trainer".into())
+            .spawn(move || -> Result<()> {
+                let (mut learner, run_id) = match build_learner(&cfg, &run_dir, device, &opts) {
+                    Ok(built) => built,
+                    Err(err) => {
+                        let _ = ready_tx.send(Err(err));
+                        return Ok(());
+                    }
+                };
+                let blob = export_weights(&learner.agent)?;
+                let _ = ready_tx.send(Ok(Ready {
+                    snapshot: PolicySnapshot::new(learner.version(), blob),
+                    run_id: run_id.clone(),
+                    updates: learner.updates,
+                    frames: learner.frames,
+                }));
+                let Ok(policy_tx) = policy_tx_rx.recv() else {
+                    return Ok(());
+                };
+                let mut trainer = Trainer {
+                    cfg,
+                    run_dir,
+                    device,
+                    opts,
+                    metrics,
+                    policy_tx,
+                    traj_rx,
+                    stop,
+                    handle,
+                    run_id,
+                };
+                trainer.train(&mut learner)
+            })
+            .context("starting the trainer thread")?
+    };
+    let ready = match ready_rx.recv() {
+        Ok(Ok(ready)) => ready,
+        Ok(Err(err)) => return Err(err),
+        Err(_) => {
+            return match trainer.join() {
+                Ok(res) => res.and_then(|()| bail!("the trainer stopped before it started")),
+                Err(_) => bail!("the trainer thread panicked while starting"),
+            }
+        }
+    };
+    metrics.add_frames(ready.frames);
+    metrics.set_version(ready.updates);
+    for _ in 0..ready.updates {
+        metrics.inc_updates();
+    }
+    let (policy_tx, policy_rx) = watch::channel(Arc::new(ready.snapshot));
+    let _ = policy_tx_slot.send(policy_tx);
+
+    let service_cfg = ServiceConfig {
+        run_id: ready.run_id,
+        model_config: model_cfg.clone(),
+        env_id: cfg.run.env_id.clone(),
+        episodes_per_task: cfg.run.episodes_per_task as u32,
+        latent_dim: model_cfg.encoder.latent as u32,
+        horizon: cfg.horizon() as u32,
+        max_policy_lag: opts.max_policy_lag,
+        auth_token: opts.auth_token.clone(),
+        max_message_bytes: common::wire::DEFAULT_MAX_MESSAGE_BYTES,
+        initial_credits: DEFAULT_INITIAL_CREDITS,
+    };
+    let run_dir = run_dir.to_owned();
+    let served = runtime.block_on(async move {
+        let listener = TcpListener::bind(("0.0.0.0", opts.port))
+            .await
+            .with_context(|| format!("binding the gRPC port {}", opts.port))?;
+        let addr = listener.local_addr().context("bound address")?;
+        write_atomic(&run_dir.join("learner.addr"), &format!("{addr}\n"))?;
+        println!("listening on {addr}");
+        tracing::info!(%addr, "learner service listening");
+        if let Some(port) = opts.metrics_port {
+            let listener = TcpListener::bind(("0.0.0.0", port))
+                .await
+                .with_context(|| format!("binding the metrics port {port}"))?;
+            let addr = listener.local_addr().context("bound metrics address")?;
+            write_atomic(&run_dir.join("metrics.addr"), &format!("{addr}\n"))?;
+            println!("metrics on {addr}");
+            tokio::spawn(serve_metrics(
+                listener,
+                metrics.clone(),
+                stopped(stop_rx.clone()),
+            ));
+        }
+        let _ = std::io::stdout().flush();
+        tokio::spawn(handle_signals(stop_tx.clone()));
+        let server = tokio::spawn(serve(
+            listener,
+            service_cfg,
+            Channels {
+                policy: policy_rx,
+                trajectories: traj_tx,
+            },
+            metrics.clone(),
+            opts.tls.clone(),
+            stopped(stop_rx.clone()),
+        ));
+        let trained = tokio::task::spawn_blocking(move || trainer.join())
+            .await
+            .context("joining the trainer")?;
+        // Budget reached, stopped by a signal, or failed: stop serving.
+        let _ = stop_tx.send(true);
+        let served = server.await.context("joining the service")?;
+        let trained = match trained {
+            Ok(res) => res,
+            Err(_) => bail!("the trainer thread panicked"),
+        };
+        trained?;
+        served.context("serving actors")?;
+        Ok::<(), anyhow::Error>(())
+    });
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    served
+}
+
+/// A fresh learner, or the newest checkpoint's with `--resume`, and the
+/// run id.
+fn build_learner(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    device: Device,
+    opts: &DistributedOptions,
+) -> Result<(Learner, String)> {
+    let mut learner = Learner::new(cfg.clone(), device)?;
+    let mut run_id = fresh_run_id(cfg);
+    if opts.resume {
+        match checkpoint::latest(run_dir) {
+            Some(dir) => {
+                let meta = checkpoint::load(&dir, &mut learner)
+                    .with_context(|| format!("resuming from {}", dir.display()))?;
+                run_id = meta.run_id;
+                println!(
+                    "resumed from {} (update {}, {} frames)",
+                    dir.display(),
+                    meta.updates,
+                    meta.frames
+                );
+                tracing::info!(checkpoint = %dir.display(), updates = meta.updates, frames = meta.frames, "resumed");
+            }
+            None => {
+                tracing::info!(run_dir = %run_dir.display(), "no checkpoint to resume from; starting fresh");
+            }
+        }
+    }
+    Ok((learner, run_id))
+}
+
+/// The trainer thread's state.
+struct Trainer {
+    cfg: TrainConfig,
+    run_dir: PathBuf,
+    device: Device,
+    opts: DistributedOptions,
+    metrics: Arc<Metrics>,
+    /// Newest weights; dropping it (when the trainer returns) ends the
+    /// actors' policy watches.
+    policy_tx: watch::Sender<Arc<PolicySnapshot>>,
+    /// Accepted tasks; the service's streams hold the senders.
+    traj_rx: mpsc::Receiver<Submitted>,
+    stop: watch::Receiver<bool>,
+    handle: Handle,
+    run_id: String,
+}
+
+/// The one-line progress display: redrawn in place on a terminal, one line
+/// per update otherwise (logs, pipes, tests).
+struct Progress {
+    tty: bool,
+}
+
+impl Progress {
+    fn show(&self, line: &str) {
+        let mut out = std::io::stdout().lock();
+        if self.tty {
+            let _ = write!(out, "\r{line}\x1b[K");
+        } else {
+            let _ = writeln!(out, "{line}");
+        }
+        let _ = out.flush();
+    }
+
+    fn finish(&self) {
+        if self.tty {
+            println!();
+        }
+    }
+}
+
+impl Trainer {
+    fn stopping(&self) -> bool {
+        *self.stop.borrow()
+    }
+
+    /// Fills `tasks` up to `n` from the queue; false when a stop came first.
+    fn collect(
+        &mut self,
+        n: usize,
+        tasks: &mut Vec<common::rollout::TaskTrajectory>,
+    ) -> Result<bool> {
+        while tasks.len() < n {
+            if self.stopping() {
+                return Ok(false);
+            }
+            let rx = &mut self.traj_rx;
+            match self
+                .handle
+                .block_on(async { tokio::time::timeout(RECV_POLL, rx.recv()).await })
+            {
+                Ok(Some(submitted)) => tasks.push(submitted.trajectory),
+                Ok(None) => bail!("the service closed the trajectory queue"),
+                Err(_elapsed) => {}
+            }
+        }
+        Ok(true)
+    }
+
+    fn checkpoint(&self, learner: &Learner, times: &mut SectionTimes) -> Result<()> {
+        let started = Instant::now();
+        let dir = checkpoint::save(
+            learner,
+            &self.run_id,
+            &self.run_dir,
+            self.opts.keep_checkpoints,
+        )
+        .context("writing a checkpoint")?;
+        times.checkpoint += started.elapsed().as_secs_f64();
+        tracing::info!(checkpoint = %dir.display(), updates = learner.updates, "checkpoint written");
+        Ok(())
+    }
+
+    fn train(&mut self, learner: &mut Learner) -> Result<()> {
+        let cfg = self.cfg.clone();
+        let spec = lookup(&cfg.run.env_id)?;
+        let episodes = cfg.run.episodes_per_task;
+        let csv_path = self.run_dir.join("metrics.csv");
+        let appending = learner.updates > 0 && csv_path.is_file();
+        let mut csv = std::fs::OpenOptions::new()
+            .create(true)
+            .append(appending)
+            .write(true)
+            .truncate(!appending)
+            .open(&csv_path)
+            .with_context(|| format!("opening {}", csv_path.display()))?;
+        if !appending {
+            writeln!(csv, "{CSV_HEADER}")?;
+        }
+        let progress = Progress {
+            tty: std::io::stdout().is_terminal(),
+        };
+        let start = Instant::now();
+        let frames_at_start = learner.frames;
+        let mut times = SectionTimes::default();
+        let mut curve: Vec<CurvePoint> = Vec::new();
+        let mut last_eval: Option<EvalResult> = None;
+        let mut last_checkpoint = learner.updates;
+        let mut tasks = Vec::with_capacity(cfg.sampler.tasks_per_update);
+        while learner.frames < cfg.run.total_frames {
+            tasks.clear();
+            let started = Instant::now();
+            let complete = self.collect(cfg.sampler.tasks_per_update, &mut tasks)?;
+            times.receive += started.elapsed().as_secs_f64();
+            if !complete {
+                break;
+            }
+            let frames: u64 = tasks.iter().map(|t| t.len() as u64).sum();
+            if self.opts.discard {
+                learner.frames += frames;
+                self.metrics.add_frames(frames);
+                let fps = (learner.frames - frames_at_start) as f64 / start.elapsed().as_secs_f64();
+                self.metrics.set_fps(fps);
+                progress.show(&format!(
+                    "discard | frames {:>9} | {fps:>7.0} fps received | actors {}",
+                    learner.frames,
+                    self.metrics.actors_connected()
+                ));
+                continue;
+            }
+            let train_returns = train_returns(&tasks, episodes);
+            let started = Instant::now();
+            let frames_before = learner.frames;
+            let stats = learner.update(&tasks);
+            times.update += started.elapsed().as_secs_f64();
+
+            let started = Instant::now();
+            let blob = export_weights(&learner.agent)?;
+            self.policy_tx
+                .send_replace(Arc::new(PolicySnapshot::new(learner.version(), blob)));
+            times.publish += started.elapsed().as_secs_f64();
+
+            let wall = start.elapsed().as_secs_f64();
+            let fps = (learner.frames - frames_at_start) as f64 / wall.max(1e-9);
+            let m = &self.metrics;
+            m.add_frames(learner.frames - frames_before);
+            m.inc_updates();
+            m.set_version(learner.version());
+            m.set_fps(fps);
+            for (name, value) in &stats {
+                if let Some(short) = name.strip_prefix("losses/") {
+                    m.set_loss(short, *value);
+                }
+            }
+            let evaluate_now = (cfg.eval.every_updates > 0
+                && learner.updates % cfg.eval.every_updates as u64 == 0)
+                || learner.frames >= cfg.run.total_frames;
+            if evaluate_now {
+                let started = Instant::now();
+                let e = evaluate(
+                    &learner.agent.model,
+                    spec,
+                    episodes,
+                    cfg.eval.tasks,
+                    cfg.eval.greedy,
+                    learner.updates * 1000,
+                    self.device,
+                );
+                times.eval += started.elapsed().as_secs_f64();
+                for (k, r) in e.returns.iter().enumerate() {
+                    m.set_eval_return(k as u32 + 1, *r);
+                }
+                curve.push(CurvePoint {
+                    frames: learner.frames,
+                    updates: learner.updates,
+                    eval: e.clone(),
+                });
+                last_eval = Some(e);
+            }
+            write_csv_row(
+                &mut csv,
+                learner.frames,
+                learner.updates,
+                fps,
+                &train_returns,
+                last_eval.as_ref(),
+                &stats,
+            )?;
+            csv.flush()?;
+            if self.opts.checkpoint_every > 0 && learner.updates % self.opts.checkpoint_every == 0 {
+                self.checkpoint(learner, &mut times)?;
+                last_checkpoint = learner.updates;
+            }
+            let wall = start.elapsed().as_secs_f64();
+            times.report(m, wall);
+            let eval_ep = last_eval
+                .as_ref()
+                .and_then(|e| e.returns.last().copied())
+                .map_or_else(|| "-".to_owned(), |r| format!("{r:.3}"));
+            progress.show(&format!(
+                "update {:>5} | frames {:>9} | {:>6.0} fps | version {} | eval ep{episodes} {eval_ep} | loss {:.4} | actors {} | transport {:.1}%",
+                learner.updates,
+                learner.frames,
+                fps,
+                learner.version(),
+                stats.get("losses/total").copied().unwrap_or(f64::NAN),
+                m.actors_connected(),
+                100.0 * (times.publish + times.receive) / wall.max(1e-9),
+            ));
+        }
+        progress.finish();
+        if !self.opts.discard {
+            if learner.updates != last_checkpoint || checkpoint::latest(&self.run_dir).is_none() {
+                self.checkpoint(learner, &mut times)?;
+            }
+            let wall = start.elapsed().as_secs_f64();
+            times.report(&self.metrics, wall);
+            tracing::info!(
+                updates = learner.updates,
+                frames = learner.frames,
+                wall_s = format!("{wall:.1}"),
+                receive_share = format!("{:.3}", times.receive / wall.max(1e-9)),
+                update_share = format!("{:.3}", times.update / wall.max(1e-9)),
+                publish_share = format!("{:.3}", times.publish / wall.max(1e-9)),
+                eval_share = format!("{:.3}", times.eval / wall.max(1e-9)),
+                checkpoint_share = format!("{:.3}", times.checkpoint / wall.max(1e-9)),
+                "trainer stopped"
+            );
+            println!(
+                "trainer time: update {:.1} s, publish {:.2} s, receive {:.1} s, eval {:.1} s, checkpoint {:.2} s of {wall:.1} s",
+                times.update, times.publish, times.receive, times.eval, times.checkpoint
+            );
+            if !curve.is_empty() {
+                if let Err(err) = crate::plot::learning_curve(
+                    &curve,
+                    &cfg,
+                    &self.run_dir.join("learning_curve.png"),
+                ) {
+                    tracing::warn!(error = %err, "cannot draw the learning curve");
+                }
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,81 @@
+#!/usr/bin/env bash
+# End-to-end speed of the distributed system on this machine, both phases
+# against a real learner on loopback (release build):
+#   1. train:   1 actor + a training learner (default config: full BIMRL on
+#               MultiRoom-N4-S5-v1), frames/s trained and the trainer's time
+#               split (update / publish / receive, from its metrics);
+#   2. actor:   1 actor against `learner --discard` (accepts and drops every
+#               task, so the actor is the bottleneck), frames/s delivered.
+# Usage: scripts/bench-distributed.sh [SECONDS] [NUM_ENVS] [ENV_ID] [VARIANT]
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+cd "$BIMRL_ROOT"
+secs=${1:-60}
+num_envs=${2:-64}
+env_id=${3:-MiniGrid-MultiRoom-N4-S5-v1}
+variant=${4:-bimrl}
+bash scripts/setup.sh >/dev/null
+cargo build --release --quiet -p learner -p actor
+bin=$CARGO_TARGET_DIR/release
+work=$(mktemp -d)
+pids=()
+cleanup() {
+    for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+    wait 2>/dev/null || true
+    rm -rf "$work"
+}
+trap cleanup EXIT INT TERM
+
+scrape() { curl -fsS "http://127.0.0.1:$1/metrics" 2>/dev/null || true; }
+value() { awk -v k="$2" '$1 == k { print $2 }' <<<"$1"; }
+port_from() {  # waits for RUN_DIR/$2 and prints its port
+    for _ in $(seq 1 240); do
+        [[ -s $1/$2 ]] && { sed 's/.*://' "$1/$2"; return; }
+        sleep 0.25
+    done
+    echo "no $2 in $1" >&2; exit 1
+}
+
+# phase NAME EXTRA_LEARNER_FLAGS...: prints "frames seconds" measured over
+# $secs seconds after the first frame arrived, plus the last scrape.
+phase() {
+    local name=$1; shift
+    local dir=$work/$name
+    mkdir -p "$dir"
+    "$bin/learner" --port 0 --metrics-port 0 --run-dir "$dir" --env "$env_id" \
+        --variant "$variant" --checkpoint-every 0 "$@" >"$dir/learner.out" 2>"$dir/learner.err" &
+    local lp=$!; pids+=("$lp")
+    local port mport
+    port=$(port_from "$dir" learner.addr)
+    mport=$(port_from "$dir" metrics.addr)
+    "$bin/actor" --learner-addr "http://127.0.0.1:$port" --num-envs "$num_envs" \
+        >"$dir/actor.out" 2>"$dir/actor.err" &
+    local ap=$!; pids+=("$ap")
+    local f0=0
+    for _ in $(seq 1 1200); do
+        f0=$(value "$(scrape "$mport")" bimrl_frames_total); f0=${f0:-0}
+        [[ $f0 -gt 0 ]] && break
+        sleep 0.5
+    done
+    local t0; t0=$(date +%s.%N)
+    sleep "$secs"
+    local text; text=$(scrape "$mport")
+    local t1; t1=$(date +%s.%N)
+    local f1; f1=$(value "$text" bimrl_frames_total)
+    kill "$ap" "$lp" 2>/dev/null || true
+    wait "$ap" "$lp" 2>/dev/null || true
+    echo "$((f1 - f0)) $(echo "$t1 - $t0" | bc -l)"
+    printf '%s\n' "$text" >"$dir/last.metrics"
+}
+
+echo "[bench] $variant on $env_id, 1 actor x $num_envs envs, ${secs}s per phase, $(nproc) cores"
+read -r tf ts < <(phase train)
+shares=$(grep '^bimrl_learner_time_share' "$work/train/last.metrics" || true)
+updates=$(value "$(cat "$work/train/last.metrics")" bimrl_updates_total)
+read -r af as < <(phase actor --discard)
+printf '[bench] end-to-end (actor + training learner): %8.1f frames/s  (%s frames in %.1f s, %s updates)\n' \
+    "$(echo "$tf / $ts" | bc -l)" "$tf" "$ts" "${updates:-0}"
+printf '[bench] actor only (learner --discard):       %8.1f frames/s  (%s frames in %.1f s)\n' \
+    "$(echo "$af / $as" | bc -l)" "$af" "$as"
+echo "[bench] trainer time share (whole run; receive = waiting for + dequeuing tasks, publish = export + broadcast):"
+sed 's/^bimrl_learner_time_share{section="\(.*\)"} /  \1 /' <<<"$shares"

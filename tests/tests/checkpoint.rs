@@ -1,0 +1,133 @@
+//! Checkpoints of the learner's full state (`learner::checkpoint`):
+//! save → load into a fresh learner restores weights, optimiser moments,
+//! counters, RNG and task buffer exactly; `*.tmp` leftovers and incomplete
+//! directories are ignored; only the newest N are kept.
+
+use std::collections::BTreeMap;
+
+use common::minigrid::lookup;
+use common::sampler::{Sampler, SeedStream};
+use learner::checkpoint::{checkpoint_dir, latest, list, load, save};
+use learner::config::TrainConfig;
+use learner::update::Learner;
+use tch::{nn, Device, Tensor};
+
+fn config(variant: &str) -> TrainConfig {
+    TrainConfig::resolve(
+        variant,
+        Some(
+            "[run]\nenv_id = \"MiniGrid-Empty-5x5-v0\"\ntotal_frames = 100000\n\
+             [sampler]\nnum_envs = 2\ntasks_per_update = 2\n[ppo]\nminibatches = 1\nepochs = 1\n",
+        ),
+    )
+    .expect("config")
+}
+
+fn vs_values(vs: &nn::VarStore) -> BTreeMap<String, Vec<f32>> {
+    vs.variables()
+        .into_iter()
+        .map(|(k, t)| {
+            let v =
+                Vec::<f32>::try_from(t.to_kind(tch::Kind::Float).reshape([-1])).expect("values");
+            (k, v)
+        })
+        .collect()
+}
+
+fn opt_values(state: Vec<(String, Tensor)>) -> BTreeMap<String, Vec<f64>> {
+    state
+        .into_iter()
+        .map(|(k, t)| {
+            let v =
+                Vec::<f64>::try_from(t.to_kind(tch::Kind::Double).reshape([-1])).expect("values");
+            (k, v)
+        })
+        .collect()
+}
+
+fn trained(cfg: &TrainConfig) -> Learner {
+    let mut learner = Learner::new(cfg.clone(), Device::Cpu).expect("learner");
+    let spec = lookup(&cfg.run.env_id).expect("env");
+    let mut sampler = Sampler::new(
+        &learner.agent.model,
+        spec,
+        cfg.run.episodes_per_task,
+        2,
+        SeedStream::training(0, 1),
+        Device::Cpu,
+    );
+    let mut tasks = Vec::new();
+    sampler.run_round(&learner.agent.model, 0, 2, |t| tasks.push(t));
+    learner.update(&tasks);
+    learner
+}
+
+#[test]
+fn save_then_load_restores_weights_optimisers_counters_and_buffer() {
+    for variant in ["bimrl", "varibad-bebold"] {
+        let cfg = config(variant);
+        let learner = trained(&cfg);
+        let dir = std::env::temp_dir().join(format!("bimrl-ckpt-{variant}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = save(&learner, "run-1", &dir, 3).expect("saves");
+        assert_eq!(path, checkpoint_dir(&dir, 1));
+        let mut fresh = Learner::new(cfg.clone(), Device::Cpu).expect("learner");
+        let meta = load(&path, &mut fresh).expect("loads");
+        assert_eq!(meta.run_id, "run-1");
+        assert_eq!(
+            (fresh.updates, fresh.frames),
+            (learner.updates, learner.frames)
+        );
+        assert!(fresh.frames > 0);
+        assert_eq!(fresh.rng.state(), learner.rng.state());
+        assert_eq!(vs_values(&fresh.agent.vs), vs_values(&learner.agent.vs));
+        assert_eq!(
+            vs_values(&fresh.decoders_vs),
+            vs_values(&learner.decoders_vs)
+        );
+        if let (Some(a), Some(b)) = (&fresh.rnd, &learner.rnd) {
+            assert_eq!(vs_values(&a.predictor_vs), vs_values(&b.predictor_vs));
+            assert_eq!(vs_values(&a.target_vs), vs_values(&b.target_vs));
+        }
+        assert_eq!(
+            opt_values(fresh.opt.state()),
+            opt_values(learner.opt.state())
+        );
+        assert_eq!(
+            opt_values(fresh.opt_heads.state()),
+            opt_values(learner.opt_heads.state())
+        );
+        assert_eq!(fresh.buffer.len(), learner.buffer.len());
+        assert!(fresh.buffer.iter().eq(learner.buffer.iter()));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+#[test]
+fn tmp_dirs_are_ignored_and_only_the_newest_are_kept() {
+    let cfg = config("rl2");
+    let mut learner = Learner::new(cfg, Device::Cpu).expect("learner");
+    let dir = std::env::temp_dir().join(format!("bimrl-ckpt-keep-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(latest(&dir).is_none());
+    for updates in [3, 7, 12, 20] {
+        learner.updates = updates;
+        save(&learner, "r", &dir, 3).expect("saves");
+    }
+    let kept: Vec<u64> = list(&dir).into_iter().map(|(u, _)| u).collect();
+    assert_eq!(kept, vec![7, 12, 20]);
+    // A crash while writing ckpt-99 left its tmp dir (and a dir without
+    // meta.json): neither counts.
+    std::fs::create_dir_all(dir.join("ckpt-99.tmp")).expect("tmp");
+    std::fs::write(dir.join("ckpt-99.tmp/meta.json"), "{}").expect("junk");
+    std::fs::create_dir_all(dir.join("ckpt-98")).expect("incomplete");
+    assert_eq!(latest(&dir), Some(checkpoint_dir(&dir, 20)));
+    let mut fresh = Learner::new(config("rl2"), Device::Cpu).expect("learner");
+    load(&checkpoint_dir(&dir, 20), &mut fresh).expect("loads");
+    assert_eq!(fresh.updates, 20);
+    // The next save sweeps the leftover tmp dir.
+    learner.updates = 21;
+    save(&learner, "r", &dir, 3).expect("saves");
+    assert!(!dir.join("ckpt-99.tmp").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

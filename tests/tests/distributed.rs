@@ -1,0 +1,539 @@
+//! The real `learner` and `actor` binaries as child processes on loopback:
+//! training across the wire, an actor killed and replaced, a learner
+//! stopped with SIGTERM and resumed on the same port, and hostile requests
+//! (no token, malformed, oversized, stale) while training goes on.
+//!
+//! The binaries are (re)built once per test run with the same cargo and
+//! target dir as this test (`cargo build -p learner -p actor`), because
+//! `cargo test` builds the bins of the package under test only. Every
+//! process is killed when its handle drops, every wait is bounded, and the
+//! tests take turns (one lock): each starts libtorch processes, and the CI
+//! machine has few cores.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{mpsc, Arc, Mutex, MutexGuard, OnceLock};
+use std::time::{Duration, Instant};
+
+use actor::client::{LearnerClient, OutcomeKind};
+use common::minigrid::lookup;
+use common::model::{Agent, ModelConfig};
+use common::rollout::TaskTrajectory;
+use common::sampler::{Sampler, SeedStream};
+use common::wire::pb;
+
+const ENV: &str = "MiniGrid-Empty-5x5-v0";
+const TOKEN: &str = "it-secret";
+/// A tiny run: 4 tasks per update, one epoch, evaluation of 2 tasks.
+const TINY: &str = "[run]\nenv_id = \"MiniGrid-Empty-5x5-v0\"\ntotal_frames = 10000000\n\
+[sampler]\nnum_envs = 4\ntasks_per_update = 4\n[ppo]\nminibatches = 1\nepochs = 1\n\
+[eval]\nevery_updates = 3\ntasks = 2\n";
+
+/// One distributed test at a time.
+fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Paths of the freshly built `learner` and `actor`.
+fn binaries() -> &'static (PathBuf, PathBuf) {
+    static BUILT: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
+    BUILT.get_or_init(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let status = Command::new(cargo)
+            .args(["build", "--quiet", "-p", "learner", "-p", "actor"])
+            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+            .status()
+            .expect("cargo runs");
+        assert!(status.success(), "building learner and actor failed");
+        (
+            integration_tests::workspace_binary("learner"),
+            integration_tests::workspace_binary("actor"),
+        )
+    })
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("bimrl-it-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+/// A child process killed on drop, with its stdout lines collected.
+struct Proc {
+    child: Child,
+    lines: Arc<Mutex<Vec<String>>>,
+    new_line: mpsc::Receiver<String>,
+    name: String,
+}
+
+impl Proc {
+    fn spawn(bin: &Path, args: &[String], log: &Path, name: &str) -> Proc {
+        let stderr = std::fs::File::create(log).expect("log file");
+        let mut child = Command::new(bin)
+            .args(args)
+            .env("RUST_BACKTRACE", "0")
+            .env("RUST_LOG", "info")
+            .env_remove("BIMRL_AUTH_TOKEN")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::from(stderr))
+            .spawn()
+            .expect("spawns");
+        let stdout = child.stdout.take().expect("stdout");
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let (tx, new_line) = mpsc::channel();
+        let sink = lines.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                sink.lock().expect("lines").push(line.clone());
+                let _ = tx.send(line);
+            }
+        });
+        Proc {
+            child,
+            lines,
+            new_line,
+            name: name.to_owned(),
+        }
+    }
+
+    /// The rest of the first stdout line starting with `prefix`.
+    fn wait_line(&self, prefix: &str, limit: Duration) -> String {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(l) = self
+                .lines
+                .lock()
+                .expect("lines")
+                .iter()
+                .find_map(|l| l.strip_prefix(prefix))
+            {
+                return l.trim().to_owned();
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            assert!(
+                !left.is_zero(),
+                "{}: no line {prefix:?} within {limit:?}",
+                self.name
+            );
+            let _ = self
+                .new_line
+                .recv_timeout(left.min(Duration::from_millis(200)));
+        }
+    }
+
+    fn signal(&self, sig: &str) {
+        let status = Command::new("kill")
+            .args([sig, &self.child.id().to_string()])
+            .status()
+            .expect("kill runs");
+        assert!(status.success(), "kill {sig} {}", self.name);
+    }
+
+    fn wait_exit(&mut self, limit: Duration) -> ExitStatus {
+        let deadline = Instant::now() + limit;
+        loop {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return status;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "{} did not exit within {limit:?}",
+                self.name
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A learner child with its gRPC and metrics ports.
+struct LearnerProc {
+    proc: Proc,
+    port: u16,
+    metrics_port: u16,
+}
+
+fn port_of(addr: &str) -> u16 {
+    addr.rsplit(':')
+        .next()
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no port in {addr:?}"))
+}
+
+fn start_learner(dir: &Path, port: u16, extra: &[&str], tag: &str) -> LearnerProc {
+    let config = dir.join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    let mut args: Vec<String> = [
+        "--port",
+        &port.to_string(),
+        "--metrics-port",
+        "0",
+        "--config",
+        &config.display().to_string(),
+        "--run-dir",
+        &dir.join("run").display().to_string(),
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    if !extra.contains(&"--variant") {
+        args.extend(["--variant".into(), "rl2".into()]);
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let proc = Proc::spawn(
+        &binaries().0,
+        &args,
+        &dir.join(format!("learner-{tag}.log")),
+        &format!("learner-{tag}"),
+    );
+    let port = port_of(&proc.wait_line("listening on ", Duration::from_secs(60)));
+    let metrics_port = port_of(&proc.wait_line("metrics on ", Duration::from_secs(10)));
+    LearnerProc {
+        proc,
+        port,
+        metrics_port,
+    }
+}
+
+fn start_actor(dir: &Path, port: u16, extra: &[&str], tag: &str) -> Proc {
+    let mut args: Vec<String> = [
+        "--learner-addr",
+        &format!("http://127.0.0.1:{port}"),
+        "--num-envs",
+        "4",
+        "--actor-id",
+        tag,
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::spawn(
+        &binaries().1,
+        &args,
+        &dir.join(format!("actor-{tag}.log")),
+        tag,
+    )
+}
+
+/// `GET /metrics` over a raw socket.
+fn scrape(port: u16) -> String {
+    let Ok(mut stream) = std::net::TcpStream::connect(("127.0.0.1", port)) else {
+        return String::new();
+    };
+    let _ = stream.set_read_timeout(Some(Duration::from_secs(5)));
+    let _ = stream.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n");
+    let mut text = String::new();
+    let _ = stream.read_to_string(&mut text);
+    text
+}
+
+/// The value of the sample `name` (with labels, exactly) in an exposition.
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines().find_map(|l| {
+        let rest = l.strip_prefix(name)?.strip_prefix(' ')?;
+        match rest.trim() {
+            "NaN" => Some(f64::NAN),
+            v => v.parse().ok(),
+        }
+    })
+}
+
+/// Polls the metrics until `ok` holds; returns that scrape.
+fn wait_metrics(port: u16, limit: Duration, what: &str, ok: impl Fn(&str) -> bool) -> String {
+    let deadline = Instant::now() + limit;
+    loop {
+        let text = scrape(port);
+        if ok(&text) {
+            return text;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{what} not reached within {limit:?}; last scrape:\n{text}"
+        );
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+fn version(text: &str) -> f64 {
+    metric(text, "bimrl_policy_version").unwrap_or(-1.0)
+}
+
+#[test]
+fn an_actor_trains_the_learner_and_a_killed_actor_is_replaced() {
+    let _turn = serial();
+    let dir = scratch("train");
+    let learner = start_learner(&dir, 0, &[], "a");
+    let actor_a = start_actor(&dir, learner.port, &[], "actor-a");
+    let text = wait_metrics(
+        learner.metrics_port,
+        Duration::from_secs(90),
+        "version 3",
+        |t| version(t) >= 3.0,
+    );
+    assert!(
+        metric(&text, "bimrl_frames_total").unwrap_or(0.0) > 0.0,
+        "{text}"
+    );
+    assert!(
+        metric(&text, "bimrl_updates_total").unwrap_or(0.0) >= 3.0,
+        "{text}"
+    );
+    assert_eq!(metric(&text, "bimrl_actors_connected"), Some(1.0), "{text}");
+    for loss in ["total", "policy", "value", "entropy"] {
+        let v = metric(&text, &format!("bimrl_loss{{name=\"{loss}\"}}"));
+        assert!(v.is_some_and(f64::is_finite), "loss {loss} = {v:?}\n{text}");
+    }
+    let share = metric(&text, "bimrl_learner_time_share{section=\"update\"}");
+    assert!(share.is_some_and(|s| s > 0.0 && s <= 1.0), "{share:?}");
+
+    // SIGKILL mid-task: the learner notices, keeps serving, and a new actor
+    // takes over.
+    drop(actor_a);
+    let text = wait_metrics(
+        learner.metrics_port,
+        Duration::from_secs(30),
+        "no actor connected",
+        |t| metric(t, "bimrl_actors_connected") == Some(0.0),
+    );
+    let before = version(&text);
+    let _actor_b = start_actor(&dir, learner.port, &[], "actor-b");
+    let text = wait_metrics(
+        learner.metrics_port,
+        Duration::from_secs(60),
+        "two more versions",
+        |t| version(t) >= before + 2.0,
+    );
+    assert_eq!(metric(&text, "bimrl_actors_connected"), Some(1.0), "{text}");
+    assert_eq!(metric(&text, "bimrl_handshakes_total"), Some(2.0), "{text}");
+    // Progress lines are printed per update (stdout is not a terminal).
+    learner.proc.wait_line("update ", Duration::from_secs(1));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_sigtermed_learner_checkpoints_and_resumes_and_its_actor_reconnects() {
+    let _turn = serial();
+    let dir = scratch("resume");
+    let mut learner = start_learner(&dir, 0, &["--checkpoint-every", "0"], "first");
+    let port = learner.port;
+    let _actor = start_actor(&dir, port, &[], "actor-r");
+    wait_metrics(
+        learner.metrics_port,
+        Duration::from_secs(90),
+        "version 2",
+        |t| version(t) >= 2.0,
+    );
+    learner.proc.signal("-TERM");
+    let status = learner.proc.wait_exit(Duration::from_secs(60));
+    assert!(status.success(), "learner exit status {status:?}");
+    let ckpts = learner::checkpoint::list(&dir.join("run"));
+    let (saved, path) = ckpts.last().cloned().expect("a final checkpoint");
+    let meta = learner::checkpoint::read_meta(&path).expect("meta");
+    assert!(
+        saved >= 2 && meta.updates == saved && meta.frames > 0,
+        "{meta:?}"
+    );
+
+    // Same port, --resume: the actor finds it again by itself.
+    let learner = start_learner(&dir, port, &["--resume"], "second");
+    assert_eq!(learner.port, port);
+    learner.proc.wait_line(
+        &format!("resumed from {}", path.display()),
+        Duration::from_secs(5),
+    );
+    let text = wait_metrics(
+        learner.metrics_port,
+        Duration::from_secs(90),
+        "newer versions after resuming",
+        |t| version(t) >= saved as f64 + 2.0,
+    );
+    assert_eq!(metric(&text, "bimrl_actors_connected"), Some(1.0), "{text}");
+    let frames = metric(&text, "bimrl_frames_total").unwrap_or(0.0);
+    assert!(frames > meta.frames as f64, "{frames} <= {}", meta.frames);
+    assert!(metric(&text, "bimrl_updates_total").unwrap_or(0.0) >= saved as f64 + 2.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+async fn next_outcome(sender: &mut actor::client::TrajectorySender) -> actor::client::Outcome {
+    tokio::time::timeout(Duration::from_secs(10), sender.next_outcome())
+        .await
+        .expect("an outcome in time")
+        .expect("an outcome")
+}
+
+/// One real task of the tiny run, acted by a fresh RL² model.
+fn real_task(version: u64) -> TaskTrajectory {
+    let spec = lookup(ENV).expect("env");
+    let cfg = ModelConfig::preset("rl2", i64::from(spec.max_steps)).expect("preset");
+    let agent = Agent::new(&cfg, tch::Device::Cpu, 5);
+    let mut sampler = Sampler::new(
+        &agent.model,
+        spec,
+        4,
+        1,
+        SeedStream::training(123, 1 << 24),
+        tch::Device::Cpu,
+    );
+    let mut tasks = Vec::new();
+    sampler.run_round(&agent.model, version, 1, |t| tasks.push(t));
+    tasks.pop().expect("one task")
+}
+
+#[test]
+fn unauthenticated_malformed_oversized_and_stale_requests_are_refused_while_training_goes_on() {
+    let _turn = serial();
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime")
+        .block_on(hostile_requests());
+}
+
+/// The body of the test above (async: the raw clients are tonic's).
+async fn hostile_requests() {
+    let dir = scratch("hostile");
+    let learner = start_learner(
+        &dir,
+        0,
+        &["--auth-token", TOKEN, "--max-policy-lag", "0"],
+        "h",
+    );
+    let _actor = start_actor(&dir, learner.port, &["--auth-token", TOKEN], "actor-h");
+    let mp = learner.metrics_port;
+    let wait = |limit, what: &'static str, ok: fn(&str) -> bool| {
+        tokio::task::spawn_blocking(move || wait_metrics(mp, limit, what, ok))
+    };
+    wait(Duration::from_secs(90), "version 1", |t| version(t) >= 1.0)
+        .await
+        .expect("joined");
+    let addr = format!("http://127.0.0.1:{}", learner.port);
+
+    // No token, a wrong token: UNAUTHENTICATED, and fatal for the client.
+    for token in [None, Some("wrong")] {
+        let mut client = LearnerClient::connect(&addr, token, None)
+            .await
+            .expect("dials");
+        let err = client.handshake("intruder", 1).await.expect_err("refused");
+        assert!(err.is_fatal(), "{err}");
+        assert!(
+            matches!(&err, actor::client::ClientError::Rpc { status, .. }
+                if status.code() == tonic::Code::Unauthenticated),
+            "{err}"
+        );
+    }
+
+    let mut client = LearnerClient::connect(&addr, Some(TOKEN), None)
+        .await
+        .expect("dials");
+    client.handshake("raw", 7).await.expect("handshake");
+    let mut sender = client.open_trajectories("raw", 7).await.expect("stream");
+    // Malformed: one latent-noise float short.
+    let mut bad = real_task(0);
+    bad.latent_noise.pop();
+    sender.send(bad).await.expect("sent");
+    let outcome = next_outcome(&mut sender).await;
+    assert_eq!(outcome.kind, OutcomeKind::Rejected, "{}", outcome.reason);
+
+    // Stale: acted by version 0 while the learner is past it (lag 0).
+    sender.send(real_task(0)).await.expect("sent");
+    let outcome = next_outcome(&mut sender).await;
+    assert_eq!(outcome.kind, OutcomeKind::Stale, "{}", outcome.reason);
+
+    // Oversized: a 9 MiB message straight through the generated client.
+    let channel = tonic::transport::Endpoint::from_shared(addr.clone())
+        .expect("uri")
+        .connect()
+        .await
+        .expect("dials");
+    let mut raw = pb::actor_learner_client::ActorLearnerClient::new(channel)
+        .max_encoding_message_size(64 << 20);
+    let mut huge = pb::Trajectory::from(real_task(0));
+    huge.images = vec![0u8; 9 << 20].into();
+    let msg = pb::TrajectoryMessage {
+        actor_id: "raw".into(),
+        incarnation: 7,
+        sequence: 0,
+        trajectory: Some(huge),
+    };
+    let mut request = tonic::Request::new(tokio_stream::iter(vec![msg]));
+    request.metadata_mut().insert(
+        "authorization",
+        format!("Bearer {TOKEN}").parse().expect("ascii"),
+    );
+    let status = match raw.stream_trajectories(request).await {
+        Err(status) => status,
+        Ok(response) => {
+            // Credit grants may come first; the stream must end in an error.
+            let mut acks = response.into_inner();
+            loop {
+                match tokio::time::timeout(Duration::from_secs(10), acks.message())
+                    .await
+                    .expect("the learner answers in time")
+                {
+                    Ok(Some(_grant)) => continue,
+                    Ok(None) => panic!("the oversized message was not refused"),
+                    Err(status) => break status,
+                }
+            }
+        }
+    };
+    assert!(
+        matches!(
+            status.code(),
+            tonic::Code::ResourceExhausted | tonic::Code::OutOfRange | tonic::Code::Internal
+        ),
+        "{status:?}"
+    );
+
+    let text = wait(Duration::from_secs(20), "counted", |t| {
+        metric(t, "bimrl_trajectories_stale_total").unwrap_or(0.0) > 0.0
+            && metric(t, "bimrl_trajectories_rejected_total{reason=\"length\"}").unwrap_or(0.0)
+                > 0.0
+    })
+    .await
+    .expect("joined");
+    // Training goes on.
+    let now = version(&text);
+    let mp2 = learner.metrics_port;
+    tokio::task::spawn_blocking(move || {
+        wait_metrics(mp2, Duration::from_secs(60), "two more versions", |t| {
+            version(t) >= now + 2.0
+        })
+    })
+    .await
+    .expect("joined");
+    drop(learner);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_full_bimrl_model_trains_across_the_wire() {
+    let _turn = serial();
+    let dir = scratch("bimrl");
+    let learner = start_learner(&dir, 0, &["--variant", "bimrl"], "b");
+    let _actor = start_actor(&dir, learner.port, &[], "actor-bimrl");
+    let text = wait_metrics(
+        learner.metrics_port,
+        Duration::from_secs(150),
+        "one bimrl update",
+        |t| version(t) >= 1.0,
+    );
+    for loss in ["total", "elbo_state", "memory_retrieval"] {
+        let v = metric(&text, &format!("bimrl_loss{{name=\"{loss}\"}}"));
+        assert!(v.is_some_and(f64::is_finite), "loss {loss} = {v:?}\n{text}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
