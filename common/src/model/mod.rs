@@ -154,13 +154,6 @@ pub struct Model {
     pub policy: ActorCritic,
 }
 
-fn step_inputs(proj: &ProjectedInputs, t: i64, n: i64) -> ProjectedInputs {
-    ProjectedInputs {
-        keys: proj.keys.narrow(0, t * n, n),
-        values: proj.values.narrow(0, t * n, n),
-    }
-}
-
 /// `[U, N, H]` → `[N, U·H]`.
 fn flat_units(h: &Tensor) -> Tensor {
     let n = h.size()[1];
@@ -319,11 +312,14 @@ impl Model {
         let gi = self.encoder.input_gates(&obs, &prev_a, &rew);
         let mut h = state.encoder.shallow_clone();
         let mut hs = Vec::with_capacity(t_len as usize);
+        // Per-step views from one `split`: its backward is one concatenation,
+        // where per-step `narrow`s would each materialise a full-size gradient.
+        let gi_steps = gi.split(n, 0);
         for t in 0..t_len {
             if task_flags[t as usize] {
                 h = &h * keep_task.get(t).unsqueeze(1);
             }
-            h = self.encoder.gru.step(&gi.narrow(0, t * n, n), &h);
+            h = self.encoder.gru.step(&gi_steps[t as usize], &h);
             hs.push(h.shallow_clone());
         }
         let encoder_hidden = Tensor::cat(&hs, 0); // [T·N, H]
@@ -490,13 +486,16 @@ impl Model {
         let mut reads = Vec::with_capacity(t_len as usize);
         let mut written = Vec::with_capacity(t_len as usize);
         let mut events = Vec::new();
+        let base_steps = cx.base.split(n, 0);
+        let td_steps = cx.td.map(|td| td.split(n, 0));
+        let q_steps = queries.map(|q| q.split_steps(n));
         for t in 0..t_len {
             let ti = t as usize;
             if cx.task_flags[ti] {
                 h3 = &h3 * cx.keep_task.get(t).reshape([1, -1, 1]);
             }
-            let mut x1 = cx.base.narrow(0, t * n, n);
-            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), queries) {
+            let mut x1 = base_steps[ti].shallow_clone();
+            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), q_steps.as_ref()) {
                 if cx.epi_flags[ti] {
                     let ending = cx.epi_end.get(t);
                     if record && mem.hebbian() {
@@ -517,19 +516,19 @@ impl Model {
                     }
                     ms.reset_task(&cx.keep_task.get(t));
                 }
-                let read = mem.read(ms, &q.step(t, n), &h3, exclusive);
+                let read = mem.read(ms, &q[ti], &h3, exclusive);
                 x1 = Tensor::cat(&[x1, read.combined.shallow_clone()], 1);
                 reads.push(read.combined);
             }
-            let td_t = cx.td.map(|td| td.narrow(0, t * n, n));
+            let td_t = td_steps.as_ref().map(|td| td[ti].shallow_clone());
             let proj = cx
                 .level
                 .cell
                 .project(&cx.level.candidates(&x1, td_t.as_ref()));
             h3 = cx.level.cell.step(&proj, &h3).hidden;
             let o3 = cx.level.output(&h3);
-            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), queries) {
-                written.push(mem.write(ms, &q.step(t, n), &o3, exclusive));
+            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), q_steps.as_ref()) {
+                written.push(mem.write(ms, &q[ti], &o3, exclusive));
             }
             outs.push(o3);
         }
@@ -564,7 +563,11 @@ impl Model {
         let (ek, ev) = mem.episodic_tokens(q, &epi_values, &episode, t_len, n);
         let hebb = mem
             .hebbian()
-            .then(|| mem.hebbian_tokens(q, &hebb_values, &first.events, t_len, n));
+            .then(|| mem.hebbian_tokens(q, &hebb_values, &first.events, t_len, n))
+            .map(|(hk, hv)| (hk.split(n, 0), hv.split(n, 0)));
+        let (ek_s, ev_s) = (ek.split(n, 0), ev.split(n, 0));
+        let base_steps = cx.base.split(n, 0);
+        let td_steps = cx.td.map(|td| td.split(n, 0));
         let mut h3 = h0.shallow_clone();
         let mut outs = Vec::with_capacity(t_len as usize);
         let mut reads = Vec::with_capacity(t_len as usize);
@@ -572,18 +575,18 @@ impl Model {
             if cx.task_flags[t as usize] {
                 h3 = &h3 * cx.keep_task.get(t).reshape([1, -1, 1]);
             }
-            let rows = |x: &Tensor| x.narrow(0, t * n, n);
+            let ti = t as usize;
             let (keys, values) = match &hebb {
                 Some((hk, hv)) => (
-                    Tensor::stack(&[rows(&ek), rows(hk)], 1),
-                    Tensor::stack(&[rows(&ev), rows(hv)], 1),
+                    Tensor::stack(&[ek_s[ti].shallow_clone(), hk[ti].shallow_clone()], 1),
+                    Tensor::stack(&[ev_s[ti].shallow_clone(), hv[ti].shallow_clone()], 1),
                 ),
-                None => (rows(&ek).unsqueeze(1), rows(&ev).unsqueeze(1)),
+                None => (ek_s[ti].unsqueeze(1), ev_s[ti].unsqueeze(1)),
             };
             let m = mem.combine_readouts(&h3, &keys, &values);
-            let x1 = Tensor::cat(&[cx.base.narrow(0, t * n, n), m.shallow_clone()], 1);
+            let x1 = Tensor::cat(&[base_steps[ti].shallow_clone(), m.shallow_clone()], 1);
             reads.push(m);
-            let td_t = cx.td.map(|td| td.narrow(0, t * n, n));
+            let td_t = td_steps.as_ref().map(|td| td[ti].shallow_clone());
             let proj = cx
                 .level
                 .cell
@@ -615,11 +618,13 @@ impl Model {
         let t_len = task_flags.len();
         let mut h = h0.shallow_clone();
         let mut after = Vec::with_capacity(t_len);
+        let (keys, values) = (proj.keys.split(n, 0), proj.values.split(n, 0));
         for (t, &task_start) in task_flags.iter().enumerate() {
             if task_start {
                 h = &h * keep_task.get(t as i64).reshape([1, -1, 1]);
             }
-            h = level.cell.step(&step_inputs(proj, t as i64, n), &h).hidden;
+            let inputs = ProjectedInputs { keys: keys[t].shallow_clone(), values: values[t].shallow_clone() };
+            h = level.cell.step(&inputs, &h).hidden;
             after.push(h.shallow_clone());
         }
         // [T, U, N, H] → [U, T·N, H] for one output call.
