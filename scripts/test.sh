@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The project's test command: sets up what is missing (idempotent), then runs
-# formatting and lint checks, every Rust test of the workspace, and a parity
+# formatting and lint checks, every Rust test of the workspace, a parity
 # check of the MiniGrid engine against the Python reference on seeds that the
-# committed fixtures never used.
+# committed fixtures never used, the offline Kubernetes manifest validation,
+# and the docker-compose cluster test when a Docker engine is available.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
@@ -19,4 +20,9 @@ echo "[test] MiniGrid parity on unseen seeds against the Python reference"
 bash scripts/check-minigrid-parity.sh --seeds 1000-1005 --steps 120
 echo "[test] Kubernetes manifests: render both overlays and validate against the API schemas"
 bash deploy/k8s/validate.sh
+echo "[test] docker-compose cluster (skipped without a Docker engine)"
+if docker info >/dev/null 2>&1; then
+    cargo build --release --quiet -p learner -p actor
+fi
+bash deploy/test-compose.sh
 echo "[test] all checks passed"

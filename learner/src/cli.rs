@@ -3,10 +3,12 @@
 //! process) or the gRPC learner that actors connect to.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
 use tch::Device;
+use tonic_health::pb::health_check_response::ServingStatus;
 
 use crate::config::TrainConfig;
 
@@ -81,6 +83,48 @@ pub struct Args {
     /// the actors are the bottleneck.
     #[arg(long, hide = true)]
     pub discard: bool,
+    /// Probe mode, for container health checks: ask the learner at this
+    /// address (`http://HOST:PORT`, plaintext) for its `grpc.health.v1`
+    /// status of the whole server (service ""), print it and exit 0 when
+    /// SERVING, 1 otherwise (also on no answer within 3 s). Trains nothing.
+    #[arg(long, value_name = "URL")]
+    pub health_check: Option<String>,
+}
+
+/// How long `--health-check` waits for the connection and the answer together.
+pub const HEALTH_CHECK_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// Asks `addr` (`http://HOST:PORT`) for the `grpc.health.v1` status of the
+/// service "" (the whole server), within `timeout` for connecting and the
+/// answer together.
+pub fn health_check(addr: &str, timeout: Duration) -> Result<ServingStatus> {
+    use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};
+    let endpoint = tonic::transport::Endpoint::from_shared(addr.to_owned())
+        .with_context(|| format!("bad address {addr:?} (expected http://HOST:PORT)"))?
+        .connect_timeout(timeout)
+        .timeout(timeout);
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")?;
+    runtime.block_on(async {
+        let probe = async {
+            let channel = endpoint
+                .connect()
+                .await
+                .with_context(|| format!("connecting to {addr}"))?;
+            let reply = HealthClient::new(channel)
+                .check(HealthCheckRequest {
+                    service: String::new(),
+                })
+                .await
+                .context("grpc.health.v1.Health/Check")?;
+            Ok(reply.into_inner().status())
+        };
+        tokio::time::timeout(timeout, probe)
+            .await
+            .map_err(|_| anyhow!("no answer from {addr} within {timeout:?}"))?
+    })
 }
 
 /// Parses `cpu` / `cuda` / `cuda:N`.
@@ -152,6 +196,19 @@ pub fn resolve_config(args: &Args) -> Result<TrainConfig> {
 
 /// Runs the learner.
 pub fn run(args: Args) -> Result<()> {
+    if let Some(addr) = &args.health_check {
+        // Exit status 1 for anything but SERVING, as probes expect (not the
+        // 2 of main's error path).
+        match health_check(addr, HEALTH_CHECK_TIMEOUT) {
+            Ok(ServingStatus::Serving) => {
+                println!("SERVING");
+                return Ok(());
+            }
+            Ok(status) => println!("{}", status.as_str_name()),
+            Err(err) => println!("UNREACHABLE: {err:#}"),
+        }
+        std::process::exit(1);
+    }
     let cfg = resolve_config(&args)?;
     let device = parse_device(&args.device)?;
     if args.describe {
@@ -231,4 +288,48 @@ pub fn init_tracing() {
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .try_init();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The probe against a bare `grpc.health.v1` server on port 0: SERVING,
+    /// then NOT_SERVING, then an error (bounded by the timeout) once it is gone.
+    #[test]
+    fn health_check_reports_the_servers_status() {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let listener = rt
+            .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+            .unwrap();
+        let addr = format!("http://{}", listener.local_addr().unwrap());
+        let (reporter, service) = tonic_health::server::health_reporter();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let server = rt.spawn(
+            tonic::transport::Server::builder()
+                .add_service(service)
+                .serve_with_incoming_shutdown(
+                    tokio_stream::wrappers::TcpListenerStream::new(listener),
+                    async {
+                        let _ = stop_rx.await;
+                    },
+                ),
+        );
+        let timeout = Duration::from_secs(3);
+        assert_eq!(
+            health_check(&addr, timeout).unwrap(),
+            ServingStatus::Serving
+        );
+        rt.block_on(reporter.set_service_status("", tonic_health::ServingStatus::NotServing));
+        assert_eq!(
+            health_check(&addr, timeout).unwrap(),
+            ServingStatus::NotServing
+        );
+        stop_tx.send(()).unwrap();
+        rt.block_on(server).unwrap().unwrap();
+        let started = std::time::Instant::now();
+        assert!(health_check(&addr, timeout).is_err());
+        assert!(started.elapsed() < Duration::from_secs(5));
+        assert!(health_check("not a url", timeout).is_err());
+    }
 }

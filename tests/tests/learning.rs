@@ -1,6 +1,6 @@
 //! The learning test: in-process BIMRL training on MiniGrid-Empty-5x5-v0
-//! reaches a held-out episode-4 return of at least 0.8 within 60k frames
-//! (about two minutes on 2 cores).
+//! reaches a held-out episode-4 return of at least 0.8 within 55k frames
+//! (a few minutes on 2 cores).
 
 use learner::config::TrainConfig;
 use tch::Device;

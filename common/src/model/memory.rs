@@ -122,13 +122,26 @@ impl MemoryQueries {
     /// Per-step views of queries computed for a flattened `[T·N]` batch
     /// (one `split` per tensor: cheap to differentiate through).
     pub fn split_steps(&self, n: i64) -> Vec<MemoryQueries> {
-        let parts = [&self.epi_key, &self.epi_query, &self.hebb_key, &self.hebb_query].map(|t| t.split(n, 0));
+        let parts = [
+            &self.epi_key,
+            &self.epi_query,
+            &self.hebb_key,
+            &self.hebb_query,
+        ]
+        .map(|t| t.split(n, 0));
         let [ek, eq, hk, hq] = parts;
         ek.into_iter()
             .zip(eq)
             .zip(hk)
             .zip(hq)
-            .map(|(((epi_key, epi_query), hebb_key), hebb_query)| MemoryQueries { epi_key, epi_query, hebb_key, hebb_query })
+            .map(
+                |(((epi_key, epi_query), hebb_key), hebb_query)| MemoryQueries {
+                    epi_key,
+                    epi_query,
+                    hebb_key,
+                    hebb_query,
+                },
+            )
             .collect()
     }
 

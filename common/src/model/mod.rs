@@ -495,7 +495,9 @@ impl Model {
                 h3 = &h3 * cx.keep_task.get(t).reshape([1, -1, 1]);
             }
             let mut x1 = base_steps[ti].shallow_clone();
-            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), q_steps.as_ref()) {
+            if let (Some(mem), Some(ms), Some(q)) =
+                (&self.memory, mem_state.as_mut(), q_steps.as_ref())
+            {
                 if cx.epi_flags[ti] {
                     let ending = cx.epi_end.get(t);
                     if record && mem.hebbian() {
@@ -527,7 +529,9 @@ impl Model {
                 .project(&cx.level.candidates(&x1, td_t.as_ref()));
             h3 = cx.level.cell.step(&proj, &h3).hidden;
             let o3 = cx.level.output(&h3);
-            if let (Some(mem), Some(ms), Some(q)) = (&self.memory, mem_state.as_mut(), q_steps.as_ref()) {
+            if let (Some(mem), Some(ms), Some(q)) =
+                (&self.memory, mem_state.as_mut(), q_steps.as_ref())
+            {
                 written.push(mem.write(ms, &q[ti], &o3, exclusive));
             }
             outs.push(o3);
@@ -623,7 +627,10 @@ impl Model {
             if task_start {
                 h = &h * keep_task.get(t as i64).reshape([1, -1, 1]);
             }
-            let inputs = ProjectedInputs { keys: keys[t].shallow_clone(), values: values[t].shallow_clone() };
+            let inputs = ProjectedInputs {
+                keys: keys[t].shallow_clone(),
+                values: values[t].shallow_clone(),
+            };
             h = level.cell.step(&inputs, &h).hidden;
             after.push(h.shallow_clone());
         }
