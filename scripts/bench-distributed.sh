@@ -15,6 +15,8 @@ num_envs=${2:-64}
 env_id=${3:-MiniGrid-MultiRoom-N4-S5-v1}
 variant=${4:-bimrl}
 bash scripts/setup.sh >/dev/null
+# The venvs may be new: recompute the paths that env.sh derives from them.
+source scripts/env.sh
 cargo build --release --quiet -p learner -p actor
 bin=$CARGO_TARGET_DIR/release
 work=$(mktemp -d)

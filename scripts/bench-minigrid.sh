@@ -15,6 +15,8 @@ envs=("$@")
 tools=${BIMRL_REF_TOOLS:-$BIMRL_ROOT/../shared/tools}
 [[ -f $tools/minigrid_speed.py ]] || { echo "no minigrid_speed.py under $tools (set BIMRL_REF_TOOLS)" >&2; exit 1; }
 bash scripts/setup.sh >/dev/null
+# The venvs may be new: recompute the paths that env.sh derives from them.
+source scripts/env.sh
 cargo build --release --quiet -p common --bin minigrid
 bin=$CARGO_TARGET_DIR/release/minigrid
 printf '%-30s %14s %14s %9s\n' env "python steps/s" "rust steps/s" ratio

@@ -7,6 +7,8 @@ export BIMRL_TORCH_VENV=${BIMRL_TORCH_VENV:-$BIMRL_ROOT/.venv-torch}
 export BIMRL_REF_VENV=${BIMRL_REF_VENV:-$BIMRL_ROOT/.venv-minigrid}
 # tch links the libtorch inside the pip wheel (LIBTORCH); the binaries get an
 # rpath to it from the build scripts, so nobody needs LD_LIBRARY_PATH.
+# (A glob that matches nothing yet stays literal; scripts source this file again
+# after setup.sh has created the venv.)
 _torch_dirs=("$BIMRL_TORCH_VENV"/lib/python3*/site-packages/torch)
 export LIBTORCH=${_torch_dirs[0]}
 unset _torch_dirs

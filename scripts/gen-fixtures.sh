@@ -6,6 +6,8 @@ set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
 bash scripts/setup.sh
+# The venvs may be new: recompute the paths that env.sh derives from them.
+source scripts/env.sh
 tools=${BIMRL_REF_TOOLS:-$BIMRL_ROOT/../shared/tools}
 py=$BIMRL_REF_VENV/bin/python
 out=common/tests/fixtures

@@ -11,6 +11,8 @@ frames=${3:?frames}
 run_dir=${4:-runs/curve-$variant-$env_id-$frames}
 shift $(( $# >= 4 ? 4 : $# ))
 bash scripts/setup.sh >/dev/null
+# The venvs may be new: recompute the paths that env.sh derives from them.
+source scripts/env.sh
 cargo build --release --quiet -p learner --bin learner
 "$CARGO_TARGET_DIR/release/learner" --in-process --variant "$variant" --env "$env_id" \
     --max-frames "$frames" --run-dir "$run_dir" "$@"

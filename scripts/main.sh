@@ -12,6 +12,8 @@ source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
 
 bash scripts/setup.sh
+# The venvs may be new: recompute the paths that env.sh derives from them.
+source scripts/env.sh
 cargo build --release --quiet -p learner -p actor
 bin=$CARGO_TARGET_DIR/release
 run_dir=runs/bimrl-MiniGrid-MultiRoom-N4-S5-v1

@@ -9,6 +9,8 @@ source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
 
 bash scripts/setup.sh
+# The venvs may be new: recompute the paths that env.sh derives from them.
+source scripts/env.sh
 
 echo "[test] cargo fmt --check"
 cargo fmt --all -- --check
