@@ -94,8 +94,17 @@ proptest! {
             prop_assert!(boxes <= boxes0, "a box appeared");
             prop_assert_eq!(loose, loose0, "a key or ball appeared or vanished");
             prop_assert_eq!(step.truncated, env.step_count() >= spec.max_steps);
-            if step.reward > 0.0 {
-                prop_assert!(step.terminated && step.reward <= 1.0 && step.reward >= 0.1);
+            // A reward only comes with success, and it is the reference's
+            // 1 − 0.9·step_count/max_steps (stepping past the end keeps
+            // counting, so it can drop below 0.1 there).
+            if step.reward != 0.0 {
+                prop_assert!(step.terminated);
+                let expected = 1.0 - 0.9 * (f64::from(env.step_count()) / f64::from(spec.max_steps));
+                prop_assert_eq!(step.reward.to_bits(), expected.to_bits());
+                if env.step_count() <= spec.max_steps {
+                    // (At step_count == max_steps it is 1 − 0.9 = 0.0999…98 in f64.)
+                    prop_assert!(step.reward > 0.1 - 1e-12 && step.reward <= 1.0);
+                }
             }
         }
     }
