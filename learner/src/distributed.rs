@@ -36,12 +36,12 @@ use tokio::sync::{mpsc, watch};
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
-use crate::eval::{evaluate, EvalResult};
+use crate::eval::EvalResult;
 use crate::metrics::{serve_metrics, Metrics};
 use crate::service::{
     serve, Channels, PolicySnapshot, ServiceConfig, Submitted, TlsIdentity, DEFAULT_INITIAL_CREDITS,
 };
-use crate::trainer::{train_returns, write_csv_row, CurvePoint, CSV_HEADER};
+use crate::trainer::{evaluate_if_due, train_returns, write_csv_row, CurvePoint, CSV_HEADER};
 use crate::update::Learner;
 
 /// How long the trainer waits on an empty queue before it looks at the stop
@@ -519,30 +519,14 @@ impl Trainer {
                     m.set_loss(short, *value);
                 }
             }
-            let evaluate_now = (cfg.eval.every_updates > 0
-                && learner.updates % cfg.eval.every_updates as u64 == 0)
-                || learner.frames >= cfg.run.total_frames;
-            if evaluate_now {
-                let started = Instant::now();
-                let e = evaluate(
-                    &learner.agent.model,
-                    spec,
-                    episodes,
-                    cfg.eval.tasks,
-                    cfg.eval.greedy,
-                    learner.updates * 1000,
-                    self.device,
-                );
+            let started = Instant::now();
+            if let Some(e) =
+                evaluate_if_due(&cfg, learner, spec, self.device, &mut curve, &mut last_eval)
+            {
                 times.eval += started.elapsed().as_secs_f64();
                 for (k, r) in e.returns.iter().enumerate() {
                     m.set_eval_return(k as u32 + 1, *r);
                 }
-                curve.push(CurvePoint {
-                    frames: learner.frames,
-                    updates: learner.updates,
-                    eval: e.clone(),
-                });
-                last_eval = Some(e);
             }
             write_csv_row(
                 &mut csv,

@@ -89,26 +89,7 @@ pub fn train_in_process(
         let stats = learner.update(&tasks);
         let secs = start.elapsed().as_secs_f64();
         let fps = learner.frames as f64 / secs.max(1e-9);
-        let evaluate_now = cfg.eval.every_updates > 0
-            && learner.updates % cfg.eval.every_updates as u64 == 0
-            || learner.frames >= cfg.run.total_frames;
-        if evaluate_now {
-            let e = evaluate(
-                &learner.agent.model,
-                spec,
-                episodes,
-                cfg.eval.tasks,
-                cfg.eval.greedy,
-                learner.updates * 1000,
-                device,
-            );
-            curve.push(CurvePoint {
-                frames: learner.frames,
-                updates: learner.updates,
-                eval: e.clone(),
-            });
-            last_eval = Some(e);
-        }
+        evaluate_if_due(&cfg, &learner, spec, device, &mut curve, &mut last_eval);
         write_csv_row(
             &mut csv,
             learner.frames,
@@ -203,6 +184,40 @@ pub fn write_csv_row(
         s("losses/value_prediction"),
         s("losses/memory_retrieval"),
     )
+}
+
+/// Evaluates on held-out seeds when the schedule says so (every
+/// `eval.every_updates` updates, and at the end of the budget), recording the
+/// result in `curve` and `last_eval`; returns it when one ran.
+pub fn evaluate_if_due(
+    cfg: &TrainConfig,
+    learner: &Learner,
+    spec: common::minigrid::EnvSpec,
+    device: Device,
+    curve: &mut Vec<CurvePoint>,
+    last_eval: &mut Option<EvalResult>,
+) -> Option<EvalResult> {
+    let due = (cfg.eval.every_updates > 0 && learner.updates % cfg.eval.every_updates as u64 == 0)
+        || learner.frames >= cfg.run.total_frames;
+    if !due {
+        return None;
+    }
+    let e = evaluate(
+        &learner.agent.model,
+        spec,
+        cfg.run.episodes_per_task,
+        cfg.eval.tasks,
+        cfg.eval.greedy,
+        learner.updates * 1000,
+        device,
+    );
+    curve.push(CurvePoint {
+        frames: learner.frames,
+        updates: learner.updates,
+        eval: e.clone(),
+    });
+    *last_eval = Some(e.clone());
+    Some(e)
 }
 
 /// The default run dir for a variant and env.
