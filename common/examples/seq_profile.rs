@@ -1,5 +1,6 @@
 //! Quick timing of the whole-sequence forward (+ backward) per preset (a
 //! profiling aid; the criterion benches are the reference numbers).
+//! Usage: seq_profile [PRESETS] [N] [T], with LOSS=policy|l1l2enc.
 
 use common::model::{Agent, ModelConfig, SequenceInputs};
 use tch::{Device, Kind, Tensor};
@@ -43,7 +44,24 @@ fn main() {
         let start = std::time::Instant::now();
         let (out, _) = agent.model.forward(&inputs, &state);
         let fwd_g = start.elapsed().as_secs_f64();
-        let loss = out.logits.square().mean(Kind::Float) + out.values.square().mean(Kind::Float);
+        // LOSS=policy (default) backpropagates through the controller only;
+        // adding l1, l2 and enc also reaches the world model, the value
+        // predictor and the encoder (what the learner's auxiliary losses do).
+        let mode = std::env::var("LOSS").unwrap_or_else(|_| "policy".into());
+        let mut terms = vec![
+            out.logits.square().mean(Kind::Float),
+            out.values.square().mean(Kind::Float),
+        ];
+        for (tag, extra) in [
+            ("l1", &out.world_model_out),
+            ("l2", &out.value_predictor_out),
+            ("enc", &out.latent_mean),
+        ] {
+            if let (true, Some(o)) = (mode.contains(tag), extra) {
+                terms.push(o.square().mean(Kind::Float));
+            }
+        }
+        let loss = Tensor::stack(&terms, 0).sum(Kind::Float);
         let start = std::time::Instant::now();
         loss.backward();
         let bwd = start.elapsed().as_secs_f64();

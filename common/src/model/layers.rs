@@ -112,7 +112,7 @@ impl SimpleVision {
 /// Input `[U, N, in]` → `[U, N, out]`.
 #[derive(Debug)]
 pub struct GroupLinear {
-    weight: Tensor,
+    pub(crate) weight: Tensor,
 }
 
 impl GroupLinear {
@@ -174,11 +174,16 @@ impl GruCell {
 
 /// The GRU update from input gates and hidden gates (PyTorch's gate order r, z, n).
 pub fn gru_update(gi: &Tensor, gh: &Tensor, h: &Tensor, hidden: i64) -> Tensor {
-    let last = gi.dim() as i64 - 1;
-    let rz = (gi.narrow(last, 0, 2 * hidden) + gh.narrow(last, 0, 2 * hidden)).sigmoid();
-    let r = rz.narrow(last, 0, hidden);
-    let z = rz.narrow(last, hidden, hidden);
-    let n = (gi.narrow(last, 2 * hidden, hidden) + r * gh.narrow(last, 2 * hidden, hidden)).tanh();
+    gru_update_along(gi, gh, h, hidden, gi.dim() as i64 - 1)
+}
+
+/// `gru_update` with the gates along axis `dim` (the fused BRIM cell keeps
+/// the batch innermost).
+pub fn gru_update_along(gi: &Tensor, gh: &Tensor, h: &Tensor, hidden: i64, dim: i64) -> Tensor {
+    let rz = (gi.narrow(dim, 0, 2 * hidden) + gh.narrow(dim, 0, 2 * hidden)).sigmoid();
+    let r = rz.narrow(dim, 0, hidden);
+    let z = rz.narrow(dim, hidden, hidden);
+    let n = (gi.narrow(dim, 2 * hidden, hidden) + r * gh.narrow(dim, 2 * hidden, hidden)).tanh();
     // (1 − z)·n + z·h  ==  n + z·(h − n)
     &n + z * (h - &n)
 }
@@ -186,10 +191,10 @@ pub fn gru_update(gi: &Tensor, gh: &Tensor, h: &Tensor, hidden: i64) -> Tensor {
 /// One GRU per unit, all units in one batched matmul. States `[U, N, H]`.
 #[derive(Debug)]
 pub struct GroupGru {
-    w_ih: Tensor,
-    w_hh: Tensor,
-    b_ih: Tensor,
-    b_hh: Tensor,
+    pub(crate) w_ih: Tensor,
+    pub(crate) w_hh: Tensor,
+    pub(crate) b_ih: Tensor,
+    pub(crate) b_hh: Tensor,
     hidden: i64,
 }
 

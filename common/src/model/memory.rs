@@ -287,8 +287,8 @@ impl Memory {
     }
 
     /// Reads both memories with this step's queries and combines the
-    /// readouts with the controller's previous state `controller [U, N, H]`
-    /// as query. Adds the episodic attention to the reference counters.
+    /// readouts with the controller's previous state, flattened
+    /// `controller [N, U·H]`, as query. Adds the episodic attention to the reference counters.
     pub fn read(
         &self,
         state: &mut MemoryState,
@@ -335,14 +335,12 @@ impl Memory {
         }
     }
 
-    /// The combined readout m_t: the controller's previous state
-    /// `controller [U, N, H]` queries the readout tokens `[N, S, V]`.
+    /// The combined readout m_t: the controller's previous state, flattened
+    /// `controller [N, U·H]`, queries the readout tokens `[N, S, V]`.
     pub fn combine_readouts(&self, controller: &Tensor, keys: &Tensor, values: &Tensor) -> Tensor {
-        let n = keys.size()[0];
-        let flat = controller.transpose(0, 1).reshape([n, -1]);
         let query = self
             .combine_query2
-            .forward(&self.combine_query1.forward(&flat));
+            .forward(&self.combine_query1.forward(controller));
         self.combine(&query, keys, values)
     }
 

@@ -9,8 +9,9 @@
 //! input gates, memory keys and queries, top-down projections, the policy
 //! heads) is done for all T steps in one call each; only the recurrent cores
 //! loop over time. Per step the order is: resets, encoder, memory read,
-//! controller, memory write; the value predictor and the world model only
-//! need the previous step of the level below, so each runs in its own loop.
+//! BRIM levels, memory write. The three levels run fused as one cell
+//! (`brim::FusedLevels`): a level's top-down input is the level below's
+//! previous state, so all levels can step together in one time loop.
 //!
 //! Architecture Invariant: the model never updates its running statistics or
 //! any other buffer while acting or recomputing; only the learner does, between
@@ -39,7 +40,7 @@ pub use config::{
 pub use state::RecurrentState;
 pub use weights::{Agent, WeightsError};
 
-use brim::{BrimLevel, ProjectedInputs};
+use brim::{BrimLevel, FusedLevels};
 use encoder::Encoder;
 use memory::Memory;
 use policy::ActorCritic;
@@ -152,27 +153,6 @@ pub struct Model {
     pub memory: Option<Memory>,
     /// Actor-critic heads.
     pub policy: ActorCritic,
-}
-
-/// `[U, N, H]` → `[N, U·H]`.
-fn flat_units(h: &Tensor) -> Tensor {
-    let n = h.size()[1];
-    h.transpose(0, 1).reshape([n, -1])
-}
-
-/// The states before each step (after that step's task reset) of a level
-/// whose states after each step are `after [T][U, N, H]`, flattened to
-/// `[T·N, U·H]` for the next level's top-down input.
-fn previous_states(initial: &Tensor, after: &[Tensor], keep_task: &Tensor) -> Tensor {
-    let t_len = after.len();
-    let mut prev = Vec::with_capacity(t_len);
-    for t in 0..t_len {
-        let h = if t == 0 { initial } else { &after[t - 1] };
-        prev.push(flat_units(
-            &(h * keep_task.get(t as i64).reshape([1, -1, 1])),
-        ));
-    }
-    Tensor::cat(&prev, 0)
 }
 
 impl Model {
@@ -347,66 +327,72 @@ impl Model {
             memory: None,
         };
 
-        // Level 1: the world model (no top-down input).
+        // The BRIM levels, all present ones fused into one cell (one set of
+        // batched ops per step for every level). Level l's top-down input is
+        // level l − 1's previous state, detached, so the levels can share one
+        // time loop; their bottom-up candidates are projected for all T here.
+        let levels: Vec<&BrimLevel> = [&self.world_model, &self.value_predictor, &self.controller]
+            .into_iter()
+            .flatten()
+            .collect();
         let mut world_model_out = None;
-        let mut prev_h1 = None;
-        if let (Some(level), Some(h0)) = (&self.world_model, &state.world_model) {
-            let z = sample.as_ref().expect("BRIM models are VAEs").detach();
-            let x1 = Tensor::cat(&[level.embedding.forward(&obs, &prev_a, &rew), z], 1);
-            let proj = level.cell.project(&level.candidates(&x1, None));
-            let (after, out) = self.run_level(level, &proj, h0, &keep_task, &task_flags, n);
-            prev_h1 = Some(previous_states(h0, &after, &keep_task).detach());
-            new_state.world_model = after
-                .last()
-                .map(Tensor::shallow_clone)
-                .or(Some(h0.shallow_clone()));
-            world_model_out = Some(out);
-        }
-
-        // Level 2: the value predictor (top-down from the world model).
         let mut value_predictor_out = None;
-        let mut prev_h2 = None;
-        if let (Some(level), Some(h0)) = (&self.value_predictor, &state.value_predictor) {
-            let belief = belief.as_ref().expect("BRIM models are VAEs");
-            let x1 = Tensor::cat(
-                &[
-                    level.embedding.forward(&obs, &prev_a, &rew),
-                    belief.shallow_clone(),
-                ],
-                1,
-            );
-            let td = prev_h1.as_ref().and_then(|low| level.top_down_input(low));
-            let proj = level.cell.project(&level.candidates(&x1, td.as_ref()));
-            let (after, out) = self.run_level(level, &proj, h0, &keep_task, &task_flags, n);
-            prev_h2 = Some(previous_states(h0, &after, &keep_task).detach());
-            new_state.value_predictor = after
-                .last()
-                .map(Tensor::shallow_clone)
-                .or(Some(h0.shallow_clone()));
-            value_predictor_out = Some(out);
-        }
-
-        // Level 3: the controller with the memory.
         let mut controller_out = None;
         let mut memory_read = None;
         let mut memory_events = None;
-        if let (Some(level), Some(h0)) = (&self.controller, &state.controller) {
+        if let Some(controller) = &self.controller {
             let belief = belief.as_ref().expect("BRIM models are VAEs");
-            let emb = level.embedding.forward(&obs, &prev_a, &rew);
+            let mut x_kv = Vec::with_capacity(levels.len());
+            if let Some(level) = &self.world_model {
+                let z = sample.as_ref().expect("BRIM models are VAEs").detach();
+                let x1 = Tensor::cat(&[level.embedding.forward(&obs, &prev_a, &rew), z], 1);
+                x_kv.push(level.cell.project_kv(&x1));
+            }
+            if let Some(level) = &self.value_predictor {
+                let emb = level.embedding.forward(&obs, &prev_a, &rew);
+                let x1 = Tensor::cat(&[emb, belief.shallow_clone()], 1);
+                x_kv.push(level.cell.project_kv(&x1));
+            }
+            // The controller's input is base ‖ memory readout; the readout
+            // part of its key/value map is applied per step.
+            let emb = controller.embedding.forward(&obs, &prev_a, &rew);
             let base = Tensor::cat(&[emb, belief.shallow_clone()], 1); // [T·N, in − mem]
-            let td = prev_h2.as_ref().and_then(|low| level.top_down_input(low));
+            let base_dim = base.size()[1];
+            let kv_w = controller.cell.kv_weight();
+            x_kv.push(base.linear::<Tensor>(&kv_w.narrow(1, 0, base_dim), None));
+            let n_levels = levels.len() as i64;
+            let read_w = self.memory.as_ref().map(|_| {
+                let w = kv_w.narrow(1, base_dim, kv_w.size()[1] - base_dim); // [kv, mem]
+                let below = Tensor::zeros(
+                    [n_levels - 1, w.size()[0], w.size()[1]],
+                    (Kind::Float, w.device()),
+                );
+                Tensor::cat(&[below, w.unsqueeze(0)], 0) // [L, kv, mem]
+            });
+            let h_levels: Vec<Tensor> = [
+                &state.world_model,
+                &state.value_predictor,
+                &state.controller,
+            ]
+            .into_iter()
+            .flatten()
+            .map(Tensor::shallow_clone)
+            .collect();
+            let h0 = Tensor::cat(&h_levels, 0);
+            let fused = FusedLevels::new(&levels, n, h0.device());
             let queries = self.memory.as_ref().map(|mem| mem.queries(&obs, belief));
-            let mem_state = state.memory.as_ref().map(memory::MemoryState::shallow);
-            let steps = StepContext {
-                level,
-                base: &base,
-                td: td.as_ref(),
+            let cx = StepContext {
+                fused: &fused,
+                controller,
+                x_kv: &Tensor::stack(&x_kv, 0),
+                read_w: read_w.as_ref(),
                 keep_task: &keep_task,
                 task_flags: &task_flags,
                 epi_flags: &epi_flags,
                 epi_end: &epi_end,
                 n,
             };
+            let mem_state = state.memory.as_ref().map(memory::MemoryState::shallow);
             // A learner recompute from a task start takes the two-pass route:
             // the memory's contents depend on past controller outputs only
             // through `detach`, so one no-grad pass fixes them and a second
@@ -414,23 +400,40 @@ impl Model {
             let fresh = task_flags.first().copied().unwrap_or(false)
                 && inputs.task_start.get(0).min().double_value(&[]) == 1.0;
             let two_pass = !exclusive && gi.requires_grad() && fresh && self.memory.is_some();
-            let pass = if two_pass {
-                let first = tch::no_grad(|| {
-                    self.controller_loop(&steps, queries.as_ref(), mem_state, h0, false, true)
-                });
-                self.controller_second_pass(
-                    &steps,
-                    queries.as_ref().expect("memory queries"),
-                    &first,
-                    h0,
-                    &inputs.episode_start,
-                )
-            } else {
-                self.controller_loop(&steps, queries.as_ref(), mem_state, h0, exclusive, false)
+            let pass = match (&self.memory, &queries) {
+                (Some(mem), Some(q)) if two_pass => {
+                    let first = tch::no_grad(|| {
+                        self.levels_loop(&cx, &h0, LoopMemory::Live(q, mem_state, false, true))
+                    });
+                    let tokens =
+                        self.memory_tokens(mem, q, &first, &inputs.episode_start, t_len, n);
+                    let second = self.levels_loop(&cx, &h0, LoopMemory::Tokens(tokens));
+                    LevelsPass {
+                        h: first.h.shallow_clone(),
+                        values: first.values.as_ref().map(Tensor::shallow_clone),
+                        memory: first.memory.as_ref().map(memory::MemoryState::shallow),
+                        ..second
+                    }
+                }
+                (Some(_), Some(q)) => {
+                    self.levels_loop(&cx, &h0, LoopMemory::Live(q, mem_state, exclusive, false))
+                }
+                _ => self.levels_loop(&cx, &h0, LoopMemory::None),
             };
-            new_state.controller = Some(pass.h3);
+            let units = controller.cell.units();
+            let mut outs = pass.level_outs;
+            let mut level_state = pass.h.split(units, 0).into_iter();
+            if self.world_model.is_some() {
+                new_state.world_model = level_state.next();
+                world_model_out = Some(outs.remove(0));
+            }
+            if self.value_predictor.is_some() {
+                new_state.value_predictor = level_state.next();
+                value_predictor_out = Some(outs.remove(0));
+            }
+            new_state.controller = level_state.next();
             new_state.memory = pass.memory;
-            controller_out = Some(Tensor::cat(&pass.outs, 0));
+            controller_out = Some(outs.remove(0));
             if let (Some(q), Some(values)) = (&queries, pass.values) {
                 let k = q.epi_key.size()[1];
                 memory_events = Some(MemoryEvents {
@@ -468,179 +471,159 @@ impl Model {
         (output, new_state)
     }
 
-    /// The controller and memory, step by step. With `record`, also returns
-    /// the Hebbian events (for the second pass).
-    fn controller_loop(
-        &self,
-        cx: &StepContext,
-        queries: Option<&memory::MemoryQueries>,
-        mut mem_state: Option<memory::MemoryState>,
-        h0: &Tensor,
-        exclusive: bool,
-        record: bool,
-    ) -> ControllerPass {
+    /// Every fused level over all steps. Per step: task resets, then (with
+    /// a live memory) the episode-end consolidation and resets and the
+    /// memory read with the controller's previous state, or (with
+    /// precomputed tokens) the combination of this step's readout tokens,
+    /// then the fused cell step, then the live memory's write of o3. With a
+    /// live memory and `record`, also returns the Hebbian events (for the
+    /// second pass).
+    fn levels_loop(&self, cx: &StepContext, h0: &Tensor, memory: LoopMemory) -> LevelsPass {
         let n = cx.n;
-        let t_len = cx.task_flags.len() as i64;
-        let mut h3 = h0.shallow_clone();
-        let mut outs = Vec::with_capacity(t_len as usize);
-        let mut reads = Vec::with_capacity(t_len as usize);
-        let mut written = Vec::with_capacity(t_len as usize);
+        let t_len = cx.task_flags.len();
+        let fused = cx.fused;
+        let units = cx.controller.cell.units();
+        let ctrl = (fused.levels() - 1) * units;
+        let lv = fused.levels();
+        let hd = cx.controller.cell.unit_hidden();
+        let kv = cx.x_kv.size()[2];
+        // Batch innermost inside the loop (see `FusedLevels`): [L, kv, N]
+        // candidates and [L·U, H, N] states per step.
+        let x_steps = cx
+            .x_kv
+            .view([lv, t_len as i64, n, kv])
+            .permute([1, 0, 3, 2])
+            .contiguous()
+            .unbind(0);
+        let flat_controller = |h: &Tensor| h.narrow(0, ctrl, units).view([units * hd, n]).tr();
+        let mut h = h0.transpose(1, 2).contiguous();
+        let mut after = Vec::with_capacity(t_len);
+        let mut outs = Vec::new();
+        let mut reads = Vec::with_capacity(t_len);
+        let mut written = Vec::new();
         let mut events = Vec::new();
-        let base_steps = cx.base.split(n, 0);
-        let td_steps = cx.td.map(|td| td.split(n, 0));
-        let q_steps = queries.map(|q| q.split_steps(n));
-        for t in 0..t_len {
-            let ti = t as usize;
+        let (mem, q_steps, mut mem_state, exclusive, record, tokens) = match memory {
+            LoopMemory::Live(q, ms, exclusive, record) => (
+                self.memory.as_ref(),
+                Some(q.split_steps(n)),
+                ms,
+                exclusive,
+                record,
+                None,
+            ),
+            LoopMemory::Tokens(tokens) => {
+                (self.memory.as_ref(), None, None, false, false, Some(tokens))
+            }
+            LoopMemory::None => (None, None, None, false, false, None),
+        };
+        for ti in 0..t_len {
+            let t = ti as i64;
             if cx.task_flags[ti] {
-                h3 = &h3 * cx.keep_task.get(t).reshape([1, -1, 1]);
+                h = &h * cx.keep_task.get(t).reshape([1, 1, -1]);
             }
-            let mut x1 = base_steps[ti].shallow_clone();
-            if let (Some(mem), Some(ms), Some(q)) =
-                (&self.memory, mem_state.as_mut(), q_steps.as_ref())
-            {
-                if cx.epi_flags[ti] {
-                    let ending = cx.epi_end.get(t);
-                    if record && mem.hebbian() {
-                        events.push(recorded_consolidation(mem, ms, &ending, t, t_len));
+            let h3 = flat_controller(&h);
+            let read = match (mem, mem_state.as_mut(), q_steps.as_ref(), tokens.as_ref()) {
+                (Some(mem), Some(ms), Some(q), _) => {
+                    if cx.epi_flags[ti] {
+                        let ending = cx.epi_end.get(t);
+                        if record && mem.hebbian() {
+                            events.push(recorded_consolidation(mem, ms, &ending, t, t_len as i64));
+                        }
+                        mem.consolidate(ms, &ending);
+                        ms.reset_episode(&(1.0 - &ending));
                     }
-                    mem.consolidate(ms, &ending);
-                    ms.reset_episode(&(1.0 - &ending));
-                }
-                if cx.task_flags[ti] {
-                    if record && t > 0 {
-                        let keep = cx.keep_task.get(t);
-                        events.push(memory::HebbianEvent {
-                            step: t,
-                            chosen_steps: None,
-                            gate: keep.zeros_like(),
-                            keep: Some(keep),
-                        });
+                    if cx.task_flags[ti] {
+                        if record && t > 0 {
+                            let keep = cx.keep_task.get(t);
+                            events.push(memory::HebbianEvent {
+                                step: t,
+                                chosen_steps: None,
+                                gate: keep.zeros_like(),
+                                keep: Some(keep),
+                            });
+                        }
+                        ms.reset_task(&cx.keep_task.get(t));
                     }
-                    ms.reset_task(&cx.keep_task.get(t));
+                    Some(mem.read(ms, &q[ti], &h3, exclusive).combined)
                 }
-                let read = mem.read(ms, &q[ti], &h3, exclusive);
-                x1 = Tensor::cat(&[x1, read.combined.shallow_clone()], 1);
-                reads.push(read.combined);
+                (Some(mem), _, _, Some(tok)) => {
+                    Some(mem.combine_readouts(&h3, &tok.keys[ti], &tok.values[ti]))
+                }
+                _ => None,
+            };
+            let x_t = match (&read, cx.read_w) {
+                (Some(m), Some(w)) => {
+                    x_steps[ti].baddbmm(w, &m.tr().unsqueeze(0).expand([lv, -1, n], false), 1, 1)
+                }
+                _ => x_steps[ti].shallow_clone(),
+            };
+            if let Some(m) = read {
+                reads.push(m);
             }
-            let td_t = td_steps.as_ref().map(|td| td[ti].shallow_clone());
-            let proj = cx
-                .level
-                .cell
-                .project(&cx.level.candidates(&x1, td_t.as_ref()));
-            h3 = cx.level.cell.step(&proj, &h3).hidden;
-            let o3 = cx.level.output(&h3);
-            if let (Some(mem), Some(ms), Some(q)) =
-                (&self.memory, mem_state.as_mut(), q_steps.as_ref())
-            {
+            h = fused.step(&x_t, &h).hidden;
+            if let (Some(mem), Some(ms), Some(q)) = (mem, mem_state.as_mut(), q_steps.as_ref()) {
+                // The write needs this step's o3 now.
+                let o3 = cx.controller.output_flat(&flat_controller(&h));
                 written.push(mem.write(ms, &q[ti], &o3, exclusive));
+                outs.push(o3);
             }
-            outs.push(o3);
+            after.push(h.shallow_clone());
         }
-        let values = (!written.is_empty()).then(|| Tensor::cat(&written, 0));
-        ControllerPass {
-            h3,
-            outs,
+        // Every level's outputs in one call per level: [T, L·U, H, N] →
+        // [L, T·N, U·H].
+        let flat = Tensor::stack(&after, 0)
+            .view([t_len as i64, lv, units * hd, n])
+            .permute([1, 0, 3, 2])
+            .reshape([lv, t_len as i64 * n, units * hd]);
+        let mut level_outs: Vec<Tensor> = [&self.world_model, &self.value_predictor]
+            .into_iter()
+            .flatten()
+            .enumerate()
+            .map(|(i, level)| level.output_flat(&flat.get(i as i64)))
+            .collect();
+        level_outs.push(if outs.is_empty() {
+            cx.controller.output_flat(&flat.get(lv - 1))
+        } else {
+            Tensor::cat(&outs, 0)
+        });
+        LevelsPass {
+            h: h.transpose(1, 2).contiguous(),
+            level_outs,
             reads,
-            values,
+            values: (!written.is_empty()).then(|| Tensor::cat(&written, 0)),
             memory: mem_state,
             events,
         }
     }
 
-    /// The second pass of a recompute: memory readouts of every step in
-    /// batched calls from the first pass's (detached) controller outputs, then
-    /// the controller loop with the graph.
-    fn controller_second_pass(
+    /// The second pass's memory readout tokens of every step, in batched
+    /// calls from the first pass's (detached) controller outputs.
+    fn memory_tokens(
         &self,
-        cx: &StepContext,
+        mem: &Memory,
         q: &memory::MemoryQueries,
-        first: &ControllerPass,
-        h0: &Tensor,
+        first: &LevelsPass,
         episode_start: &Tensor,
-    ) -> ControllerPass {
-        let mem = self.memory.as_ref().expect("memory");
-        let n = cx.n;
-        let t_len = cx.task_flags.len() as i64;
-        let o3_fixed = Tensor::cat(&first.outs, 0); // [T·N, V], no graph
-        let (epi_values, hebb_values) = mem.encode_values(&o3_fixed);
+        t_len: i64,
+        n: i64,
+    ) -> ReadoutTokens {
+        let o3_fixed = first.level_outs.last().expect("controller outputs"); // [T·N, V]
+        let (epi_values, hebb_values) = mem.encode_values(o3_fixed);
         let episode = episode_start.cumsum(0, Kind::Float).transpose(0, 1); // [N, T]
         let (ek, ev) = mem.episodic_tokens(q, &epi_values, &episode, t_len, n);
-        let hebb = mem
-            .hebbian()
-            .then(|| mem.hebbian_tokens(q, &hebb_values, &first.events, t_len, n))
-            .map(|(hk, hv)| (hk.split(n, 0), hv.split(n, 0)));
-        let (ek_s, ev_s) = (ek.split(n, 0), ev.split(n, 0));
-        let base_steps = cx.base.split(n, 0);
-        let td_steps = cx.td.map(|td| td.split(n, 0));
-        let mut h3 = h0.shallow_clone();
-        let mut outs = Vec::with_capacity(t_len as usize);
-        let mut reads = Vec::with_capacity(t_len as usize);
-        for t in 0..t_len {
-            if cx.task_flags[t as usize] {
-                h3 = &h3 * cx.keep_task.get(t).reshape([1, -1, 1]);
-            }
-            let ti = t as usize;
-            let (keys, values) = match &hebb {
-                Some((hk, hv)) => (
-                    Tensor::stack(&[ek_s[ti].shallow_clone(), hk[ti].shallow_clone()], 1),
-                    Tensor::stack(&[ev_s[ti].shallow_clone(), hv[ti].shallow_clone()], 1),
-                ),
-                None => (ek_s[ti].unsqueeze(1), ev_s[ti].unsqueeze(1)),
+        let (keys, values) = if mem.hebbian() {
+            let (hk, hv) = mem.hebbian_tokens(q, &hebb_values, &first.events, t_len, n);
+            let steps = |a: &Tensor, b: &Tensor| {
+                Tensor::stack(&[a.reshape([t_len, n, -1]), b.reshape([t_len, n, -1])], 2)
             };
-            let m = mem.combine_readouts(&h3, &keys, &values);
-            let x1 = Tensor::cat(&[base_steps[ti].shallow_clone(), m.shallow_clone()], 1);
-            reads.push(m);
-            let td_t = td_steps.as_ref().map(|td| td[ti].shallow_clone());
-            let proj = cx
-                .level
-                .cell
-                .project(&cx.level.candidates(&x1, td_t.as_ref()));
-            h3 = cx.level.cell.step(&proj, &h3).hidden;
-            outs.push(cx.level.output(&h3));
+            (steps(&ek, &hk), steps(&ev, &hv))
+        } else {
+            (ek.reshape([t_len, n, 1, -1]), ev.reshape([t_len, n, 1, -1]))
+        };
+        ReadoutTokens {
+            keys: keys.unbind(0),
+            values: values.unbind(0),
         }
-        ControllerPass {
-            h3: first.h3.shallow_clone(),
-            outs,
-            reads,
-            values: Some(epi_values),
-            memory: first.memory.as_ref().map(memory::MemoryState::shallow),
-            events: Vec::new(),
-        }
-    }
-
-    /// Runs one level over all steps; returns the states after each step and
-    /// the outputs `[T·N, out]`.
-    fn run_level(
-        &self,
-        level: &BrimLevel,
-        proj: &ProjectedInputs,
-        h0: &Tensor,
-        keep_task: &Tensor,
-        task_flags: &[bool],
-        n: i64,
-    ) -> (Vec<Tensor>, Tensor) {
-        let t_len = task_flags.len();
-        let mut h = h0.shallow_clone();
-        let mut after = Vec::with_capacity(t_len);
-        let (keys, values) = (proj.keys.split(n, 0), proj.values.split(n, 0));
-        for (t, &task_start) in task_flags.iter().enumerate() {
-            if task_start {
-                h = &h * keep_task.get(t as i64).reshape([1, -1, 1]);
-            }
-            let inputs = ProjectedInputs {
-                keys: keys[t].shallow_clone(),
-                values: values[t].shallow_clone(),
-            };
-            h = level.cell.step(&inputs, &h).hidden;
-            after.push(h.shallow_clone());
-        }
-        // [T, U, N, H] → [U, T·N, H] for one output call.
-        let stacked = Tensor::stack(&after, 0).permute([1, 0, 2, 3]).reshape([
-            level.cell.units(),
-            -1,
-            level.cell.unit_hidden(),
-        ]);
-        (after, level.output(&stacked))
     }
 
     /// One step for `N` env slots under no-grad: samples (or, with `greedy`,
@@ -680,11 +663,16 @@ impl Model {
     }
 }
 
-/// What the controller loop needs besides the memory.
+/// What the levels loop needs besides the memory.
 struct StepContext<'a> {
-    level: &'a BrimLevel,
-    base: &'a Tensor,
-    td: Option<&'a Tensor>,
+    fused: &'a FusedLevels,
+    controller: &'a BrimLevel,
+    /// `[L, T·N, key + value]` bottom-up candidates of every level (the
+    /// controller's without its memory readout part).
+    x_kv: &'a Tensor,
+    /// `[L, mem, key + value]` the controller's map of the memory readout
+    /// (zero for the other levels).
+    read_w: Option<&'a Tensor>,
     keep_task: &'a Tensor,
     task_flags: &'a [bool],
     epi_flags: &'a [bool],
@@ -692,10 +680,33 @@ struct StepContext<'a> {
     n: i64,
 }
 
-/// What one controller pass produces.
-struct ControllerPass {
-    h3: Tensor,
-    outs: Vec<Tensor>,
+/// How the levels loop gets the controller's memory readouts.
+enum LoopMemory<'a> {
+    /// Read and write a live memory: queries, state, `exclusive`, `record`.
+    Live(
+        &'a memory::MemoryQueries,
+        Option<memory::MemoryState>,
+        bool,
+        bool,
+    ),
+    /// Combine precomputed readout tokens (the second pass).
+    Tokens(ReadoutTokens),
+    /// No memory.
+    None,
+}
+
+/// Per-step readout tokens `[N, S, V]` (episodic, then Hebbian).
+struct ReadoutTokens {
+    keys: Vec<Tensor>,
+    values: Vec<Tensor>,
+}
+
+/// What one levels pass produces.
+struct LevelsPass {
+    /// Fused unit states after the last step `[L·U, N, H]`.
+    h: Tensor,
+    /// `[T·N, out]` outputs of each present level, in level order.
+    level_outs: Vec<Tensor>,
     reads: Vec<Tensor>,
     values: Option<Tensor>,
     memory: Option<memory::MemoryState>,

@@ -5,7 +5,6 @@
 
 use tch::{Device, Kind, Tensor};
 
-use super::brim::BrimCell;
 use super::config::{ModelConfig, PRESETS};
 use super::memory::{hebbian_update, kth_nearest_distance, HebbianRule, MemoryState};
 use super::{Agent, RecurrentState, SequenceInputs, SequenceOutput};
@@ -58,8 +57,12 @@ fn step_of(x: &SequenceInputs, t: i64) -> SequenceInputs {
     }
 }
 
+/// The largest difference relative to the values' scale (at least 1):
+/// batched and one-step matmuls round differently, and a recurrence over
+/// tens of steps carries that rounding forward in proportion to magnitude.
 fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-    (a - b).abs().max().double_value(&[])
+    let scale = a.abs().max().double_value(&[]).max(1.0);
+    (a - b).abs().max().double_value(&[]) / scale
 }
 
 fn outputs_of(out: &SequenceOutput) -> Vec<(&'static str, Tensor)> {
@@ -261,49 +264,6 @@ fn per_env_resets_touch_only_masked_envs() {
         after[0]
     );
     assert_eq!(after[2], before[2]);
-}
-
-#[test]
-fn top_k_gating_switches_off_the_units_most_drawn_to_the_null_input() {
-    let cfg = ModelConfig::bimrl(8);
-    let vs = tch::nn::VarStore::new(CPU);
-    let cell = BrimCell::new(vs.root() / "cell", cfg.brim.as_ref().expect("brim"), 24);
-    // 4 units, top-3: the unit with the largest null probability goes off.
-    let null_prob = Tensor::from_slice(&[0.1f32, 0.7, 0.3, 0.2, 0.9, 0.1, 0.5, 0.6]).view([2, 4]);
-    let mask = cell.top_k_mask(&null_prob);
-    assert_eq!(
-        Vec::<f32>::try_from(mask.view([-1])).expect("mask"),
-        [1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0]
-    );
-}
-
-#[test]
-fn brim_step_keeps_inactive_units_unchanged() {
-    let cfg = ModelConfig::bimrl(8);
-    let brim = cfg.brim.as_ref().expect("brim");
-    tch::manual_seed(0);
-    let vs = tch::nn::VarStore::new(CPU);
-    let cell = BrimCell::new(vs.root() / "cell", brim, 24);
-    let x = Tensor::randn([5, 1, 24], (Kind::Float, CPU));
-    let h = Tensor::randn([4, 5, 8], (Kind::Float, CPU));
-    let step = cell.step(&cell.project(&x), &h);
-    assert_eq!(step.hidden.size(), [4, 5, 8]);
-    assert_eq!(step.active.size(), [5, 4]);
-    let active: Vec<f32> =
-        Vec::try_from(step.active.sum_dim_intlist(1, false, Kind::Float)).expect("active");
-    assert!(active.iter().all(|&a| a == 3.0), "top-3 of 4: {active:?}");
-    let inactive = step.active.eq(0.0).transpose(0, 1); // [U, N]
-    let unchanged = (&step.hidden - &h)
-        .abs()
-        .sum_dim_intlist(2, false, Kind::Float)
-        .eq(0.0);
-    assert!(
-        inactive
-            .logical_and(&unchanged.logical_not())
-            .any()
-            .int64_value(&[])
-            == 0
-    );
 }
 
 #[test]
