@@ -20,6 +20,7 @@ fn main() {
             0,
         );
         let mut state = agent.model.initial_state(n, Device::Cpu);
+        let prepared = tch::no_grad(|| agent.model.prepare(n, Device::Cpu));
         let opts = (Kind::Float, Device::Cpu);
         let images = Tensor::randint(11, [1, n, 147], opts);
         let steps = 200;
@@ -34,7 +35,9 @@ fn main() {
                 task_start: Tensor::full([1, n], if t == 0 { 1.0 } else { 0.0 }, opts),
                 latent_noise: agent.model.sample_noise(1, n, Device::Cpu),
             };
-            let _ = agent.model.act(&mut state, &inputs, false);
+            let _ = agent
+                .model
+                .act_prepared(&prepared, &mut state, &inputs, false);
         }
         let per = start.elapsed().as_secs_f64() / steps as f64;
         println!(

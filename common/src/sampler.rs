@@ -204,6 +204,8 @@ impl Sampler {
         let mut episode_start = vec![0f32; n];
         let mut task_start = vec![0f32; n];
         let mut next_obs = vec![0f32; n * OBS_DIM as usize];
+        // The weights stay fixed for the round: derive the fused ones once.
+        let prepared = tch::no_grad(|| model.prepare(n as i64, self.device));
         while finished < n_tasks {
             for (slot, rec) in self.recordings.iter().enumerate() {
                 let obs = &self.tasks[slot].observation().image;
@@ -245,7 +247,7 @@ impl Sampler {
                     .to_device(self.device),
                 latent_noise: noise.shallow_clone(),
             };
-            let out = model.act(&mut self.state, &inputs, self.greedy);
+            let out = model.act_prepared(&prepared, &mut self.state, &inputs, self.greedy);
             let actions =
                 Vec::<i64>::try_from(out.actions.to_device(Device::Cpu)).expect("actions");
             let log_probs =

@@ -13,7 +13,7 @@ use tch::{Device, Kind, Tensor};
 
 use super::config::BrimConfig;
 use super::layers::{
-    gru_update_along, linear, linear_no_bias, GroupGru, GroupLinear, SimpleVision,
+    gru_update_along, linear, linear_no_bias, GroupGru, GroupLinear, SarParts, SimpleVision,
 };
 
 /// The per-level embedding of (s_t, a_{t−1}, r_t): own SimpleVision, action and
@@ -42,17 +42,19 @@ impl LevelEmbedding {
         }
     }
 
-    /// `obs [N,148]`, `prev_action [N,1]`, `reward [N,1]` → `[N, input_embed]`.
-    pub fn forward(&self, obs: &Tensor, prev_action: &Tensor, reward: &Tensor) -> Tensor {
-        let cat = Tensor::cat(
-            &[
-                self.vision.forward(obs),
-                self.action.forward(prev_action).relu(),
-                self.reward.forward(reward).relu(),
-            ],
-            1,
-        );
-        self.out.forward(&cat.relu())
+    /// The (s, a, r) embedding parts (run together with the other levels'
+    /// and the encoder's through `layers::sar_features`).
+    pub fn sar(&self) -> SarParts<'_> {
+        SarParts {
+            vision: &self.vision,
+            action: &self.action,
+            reward: &self.reward,
+        }
+    }
+
+    /// `[N, input_embed]` from the (s, a, r) features `[N, s + a + r]`.
+    pub fn from_sar(&self, sar: &Tensor) -> Tensor {
+        self.out.forward(&sar.relu())
     }
 }
 

@@ -7,7 +7,7 @@ use tch::nn::{self, Module};
 use tch::Tensor;
 
 use super::config::{EncoderConfig, PolicyInput};
-use super::layers::{linear, GruCell, SimpleVision};
+use super::layers::{linear, GruCell, SarParts, SimpleVision};
 
 /// The encoder.
 #[derive(Debug)]
@@ -40,18 +40,19 @@ impl Encoder {
         }
     }
 
-    /// GRU input gates for flattened `obs [M, 148]`, `prev_action [M, 1]`,
-    /// `reward [M, 1]` → `[M, 3H]`.
-    pub fn input_gates(&self, obs: &Tensor, prev_action: &Tensor, reward: &Tensor) -> Tensor {
-        let x = Tensor::cat(
-            &[
-                self.vision.forward(obs),
-                self.action.forward(prev_action).relu(),
-                self.reward.forward(reward).relu(),
-            ],
-            1,
-        );
-        self.gru.input_gates(&x)
+    /// The (s, a, r) embedding parts (run together with the BRIM levels'
+    /// through `layers::sar_features`).
+    pub fn sar(&self) -> SarParts<'_> {
+        SarParts {
+            vision: &self.vision,
+            action: &self.action,
+            reward: &self.reward,
+        }
+    }
+
+    /// GRU input gates `[M, 3H]` from the (s, a, r) features `[M, s + a + r]`.
+    pub fn input_gates(&self, sar: &Tensor) -> Tensor {
+        self.gru.input_gates(sar)
     }
 
     /// Posterior `(μ, log σ²)` from hidden states `[M, H]`, if this is a VAE.

@@ -78,9 +78,9 @@ impl LinearStack {
 /// obs[146] by mistake; bimrl-spec.md D9).
 #[derive(Debug)]
 pub struct SimpleVision {
-    conv: nn::Conv2D,
-    fc1: nn::Linear,
-    fc2: nn::Linear,
+    pub(crate) conv: nn::Conv2D,
+    pub(crate) fc1: nn::Linear,
+    pub(crate) fc2: nn::Linear,
 }
 
 impl SimpleVision {
@@ -105,6 +105,148 @@ impl SimpleVision {
         let feat = self.conv.forward(&img).relu().reshape([n, 72]);
         let feat = self.fc2.forward(&self.fc1.forward(&feat).relu());
         Tensor::cat(&[feat, obs.narrow(1, OBS_DIM - 1, 1)], 1)
+    }
+}
+
+/// The (s, a, r) embedding parts of one module: `SimpleVision(s) ‖
+/// ReLU(action(a)) ‖ ReLU(reward(r))`, the first half of the encoder's and of
+/// every BRIM level's input.
+#[derive(Clone, Copy, Debug)]
+pub struct SarParts<'a> {
+    /// State embedding.
+    pub vision: &'a SimpleVision,
+    /// Previous-action embedding (1 → A).
+    pub action: &'a nn::Linear,
+    /// Reward embedding (1 → R).
+    pub reward: &'a nn::Linear,
+}
+
+impl SarParts<'_> {
+    fn forward(&self, obs: &Tensor, prev_action: &Tensor, reward: &Tensor) -> Tensor {
+        Tensor::cat(
+            &[
+                self.vision.forward(obs),
+                self.action.forward(prev_action).relu(),
+                self.reward.forward(reward).relu(),
+            ],
+            1,
+        )
+    }
+
+    fn shapes(&self) -> Vec<Vec<i64>> {
+        let v = self.vision;
+        [
+            &v.conv.ws,
+            &v.fc1.ws,
+            &v.fc2.ws,
+            &self.action.ws,
+            &self.reward.ws,
+        ]
+        .iter()
+        .map(|t| t.size())
+        .collect()
+    }
+
+    fn has_biases(&self) -> bool {
+        let v = self.vision;
+        v.conv.bs.is_some()
+            && v.fc1.bs.is_some()
+            && v.fc2.bs.is_some()
+            && self.action.bs.is_some()
+            && self.reward.bs.is_some()
+    }
+}
+
+/// Several modules' (s, a, r) embeddings over the same inputs, prepared to
+/// run together: modules of equal sizes share one convolution (their
+/// filters stacked) and batched matmuls, instead of a dozen calls each.
+/// Holds weights derived from the modules' parameters: rebuild it after
+/// the weights change.
+#[derive(Debug)]
+pub struct SarBank<'a> {
+    parts: Vec<SarParts<'a>>,
+    stacked: Option<StackedSar>,
+}
+
+/// The stacked weights of a `SarBank` (G modules).
+#[derive(Debug)]
+struct StackedSar {
+    conv_w: Tensor,
+    conv_b: Tensor,
+    /// `[G, 1, 64]`, `[G, 72, 64]`, then fc2's, the action's and reward's.
+    b1: Tensor,
+    w1: Tensor,
+    b2: Tensor,
+    w2: Tensor,
+    action_w: Tensor,
+    action_b: Tensor,
+    reward_w: Tensor,
+    reward_b: Tensor,
+}
+
+impl<'a> SarBank<'a> {
+    /// A bank over `parts`, stacked when they all have the same sizes.
+    pub fn new(parts: Vec<SarParts<'a>>) -> SarBank<'a> {
+        let same = parts.windows(2).all(|w| w[0].shapes() == w[1].shapes())
+            && parts.iter().all(SarParts::has_biases);
+        let stacked = (parts.len() > 1 && same).then(|| {
+            fn bias(t: &Option<Tensor>) -> &Tensor {
+                t.as_ref().expect("checked above")
+            }
+            let stack = |f: &dyn for<'p> Fn(&'p SarParts<'p>) -> &'p Tensor| -> Tensor {
+                Tensor::stack(&parts.iter().map(f).collect::<Vec<_>>(), 0)
+            };
+            let cat = |f: &dyn for<'p> Fn(&'p SarParts<'p>) -> &'p Tensor| -> Tensor {
+                Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)
+            };
+            StackedSar {
+                conv_w: cat(&|p| &p.vision.conv.ws),
+                conv_b: cat(&|p| bias(&p.vision.conv.bs)),
+                b1: stack(&|p| bias(&p.vision.fc1.bs)).unsqueeze(1),
+                w1: stack(&|p| &p.vision.fc1.ws).transpose(1, 2),
+                b2: stack(&|p| bias(&p.vision.fc2.bs)).unsqueeze(1),
+                w2: stack(&|p| &p.vision.fc2.ws).transpose(1, 2),
+                action_w: stack(&|p| &p.action.ws).transpose(1, 2),
+                action_b: stack(&|p| bias(&p.action.bs)).unsqueeze(1),
+                reward_w: stack(&|p| &p.reward.ws).transpose(1, 2),
+                reward_b: stack(&|p| bias(&p.reward.bs)).unsqueeze(1),
+            }
+        });
+        SarBank { parts, stacked }
+    }
+
+    /// Each module's features `[M, s + a + r]` of `obs [M, 148]`,
+    /// `prev_action [M, 1]`, `reward [M, 1]`, in the order of the parts.
+    pub fn forward(&self, obs: &Tensor, prev_action: &Tensor, reward: &Tensor) -> Vec<Tensor> {
+        let Some(w) = &self.stacked else {
+            return self
+                .parts
+                .iter()
+                .map(|p| p.forward(obs, prev_action, reward))
+                .collect();
+        };
+        let g = self.parts.len() as i64;
+        let n = obs.size()[0];
+        let img = obs
+            .narrow(1, 0, OBS_DIM - 1)
+            .reshape([n, 7, 7, 3])
+            .permute([0, 3, 1, 2]);
+        // [M, 8G, 3, 3] → [G, M, 72], each module's 72 features in its own order.
+        let feat = img
+            .conv2d(&w.conv_w, Some(&w.conv_b), [1, 1], [0, 0], [1, 1], 1)
+            .relu()
+            .reshape([n, g, 72])
+            .transpose(0, 1);
+        let hidden = w.b1.baddbmm(&feat, &w.w1, 1, 1).relu();
+        let vision = w.b2.baddbmm(&hidden, &w.w2, 1, 1);
+        let done = obs
+            .narrow(1, OBS_DIM - 1, 1)
+            .unsqueeze(0)
+            .expand([g, n, 1], false);
+        // The 1 → A maps as broadcast products: [1, M, 1] · [G, 1, A] + [G, 1, A].
+        let action = (prev_action.unsqueeze(0) * &w.action_w + &w.action_b).relu();
+        let reward = (reward.unsqueeze(0) * &w.reward_w + &w.reward_b).relu();
+        Tensor::cat(&[vision, done, action, reward], 2).unbind(0)
     }
 }
 

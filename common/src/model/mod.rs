@@ -42,6 +42,7 @@ pub use weights::{Agent, WeightsError};
 
 use brim::{BrimLevel, FusedLevels};
 use encoder::Encoder;
+use layers::SarBank;
 use memory::Memory;
 use policy::ActorCritic;
 
@@ -264,7 +265,47 @@ impl Model {
         inputs: &SequenceInputs,
         state: &RecurrentState,
     ) -> (SequenceOutput, RecurrentState) {
-        self.forward_impl(inputs, state, false)
+        self.forward_impl(inputs, state, false, None)
+    }
+
+    /// The weight-derived tensors of a forward pass over `n` env slots (the
+    /// fused level weights, the stacked embedding weights), for acting
+    /// many steps with unchanged weights: build under no-grad, pass to
+    /// `act_prepared`, and build anew after the weights change.
+    pub fn prepare(&self, n: i64, device: Device) -> Prepared<'_> {
+        let levels: Vec<&BrimLevel> = [&self.world_model, &self.value_predictor, &self.controller]
+            .into_iter()
+            .flatten()
+            .collect();
+        let mut parts = vec![self.encoder.sar()];
+        parts.extend(levels.iter().map(|l| l.embedding.sar()));
+        let controller = self.controller.as_ref().map(|controller| {
+            let kv_w = controller.cell.kv_weight(); // [kv, base + mem]
+            let mem_dim = match (&self.memory, &self.cfg.brim) {
+                (Some(_), Some(b)) => b.controller_out,
+                _ => 0,
+            };
+            let base_dim = kv_w.size()[1] - mem_dim;
+            let read_w = self.memory.as_ref().map(|_| {
+                let w = kv_w.narrow(1, base_dim, mem_dim); // [kv, mem]
+                let below = Tensor::zeros(
+                    [levels.len() as i64 - 1, w.size()[0], mem_dim],
+                    (Kind::Float, device),
+                );
+                Tensor::cat(&[below, w.unsqueeze(0)], 0) // [L, kv, mem]
+            });
+            ControllerKv {
+                base_w: kv_w.narrow(1, 0, base_dim),
+                read_w,
+            }
+        });
+        Prepared {
+            n,
+            fused: (!levels.is_empty()).then(|| FusedLevels::new(&levels, n, device)),
+            sar: SarBank::new(parts),
+            levels,
+            controller,
+        }
     }
 
     /// `forward`; with `exclusive`, memory tensors of `state` are updated in
@@ -274,9 +315,19 @@ impl Model {
         inputs: &SequenceInputs,
         state: &RecurrentState,
         exclusive: bool,
+        prepared: Option<&Prepared>,
     ) -> (SequenceOutput, RecurrentState) {
         let size = inputs.images.size();
         let (t_len, n) = (size[0], size[1]);
+        let owned;
+        let prep = match prepared {
+            Some(p) if p.n == n => p,
+            _ => {
+                owned = self.prepare(n, inputs.images.device());
+                &owned
+            }
+        };
+        let levels = &prep.levels;
         let m = t_len * n;
         let obs =
             Self::observation_vector(&inputs.images, &inputs.episode_start, &inputs.task_start)
@@ -289,7 +340,11 @@ impl Model {
         let epi_flags = flags(&epi_end);
 
         // Task inference.
-        let gi = self.encoder.input_gates(&obs, &prev_a, &rew);
+        // The encoder's and every level's (s, a, r) embeddings in one go.
+        let mut sar = prep.sar.forward(&obs, &prev_a, &rew).into_iter();
+        let gi = self
+            .encoder
+            .input_gates(&sar.next().expect("encoder features"));
         let mut h = state.encoder.shallow_clone();
         let mut hs = Vec::with_capacity(t_len as usize);
         // Per-step views from one `split`: its backward is one concatenation,
@@ -331,44 +386,38 @@ impl Model {
         // batched ops per step for every level). Level l's top-down input is
         // level l − 1's previous state, detached, so the levels can share one
         // time loop; their bottom-up candidates are projected for all T here.
-        let levels: Vec<&BrimLevel> = [&self.world_model, &self.value_predictor, &self.controller]
-            .into_iter()
-            .flatten()
-            .collect();
         let mut world_model_out = None;
         let mut value_predictor_out = None;
         let mut controller_out = None;
         let mut memory_read = None;
         let mut memory_events = None;
-        if let Some(controller) = &self.controller {
+        if let (Some(controller), Some(fused), Some(ckv)) =
+            (&self.controller, &prep.fused, &prep.controller)
+        {
             let belief = belief.as_ref().expect("BRIM models are VAEs");
             let mut x_kv = Vec::with_capacity(levels.len());
             if let Some(level) = &self.world_model {
                 let z = sample.as_ref().expect("BRIM models are VAEs").detach();
-                let x1 = Tensor::cat(&[level.embedding.forward(&obs, &prev_a, &rew), z], 1);
+                let emb = level
+                    .embedding
+                    .from_sar(&sar.next().expect("level features"));
+                let x1 = Tensor::cat(&[emb, z], 1);
                 x_kv.push(level.cell.project_kv(&x1));
             }
             if let Some(level) = &self.value_predictor {
-                let emb = level.embedding.forward(&obs, &prev_a, &rew);
+                let emb = level
+                    .embedding
+                    .from_sar(&sar.next().expect("level features"));
                 let x1 = Tensor::cat(&[emb, belief.shallow_clone()], 1);
                 x_kv.push(level.cell.project_kv(&x1));
             }
             // The controller's input is base ‖ memory readout; the readout
             // part of its key/value map is applied per step.
-            let emb = controller.embedding.forward(&obs, &prev_a, &rew);
+            let emb = controller
+                .embedding
+                .from_sar(&sar.next().expect("controller features"));
             let base = Tensor::cat(&[emb, belief.shallow_clone()], 1); // [T·N, in − mem]
-            let base_dim = base.size()[1];
-            let kv_w = controller.cell.kv_weight();
-            x_kv.push(base.linear::<Tensor>(&kv_w.narrow(1, 0, base_dim), None));
-            let n_levels = levels.len() as i64;
-            let read_w = self.memory.as_ref().map(|_| {
-                let w = kv_w.narrow(1, base_dim, kv_w.size()[1] - base_dim); // [kv, mem]
-                let below = Tensor::zeros(
-                    [n_levels - 1, w.size()[0], w.size()[1]],
-                    (Kind::Float, w.device()),
-                );
-                Tensor::cat(&[below, w.unsqueeze(0)], 0) // [L, kv, mem]
-            });
+            x_kv.push(base.linear::<Tensor>(&ckv.base_w, None));
             let h_levels: Vec<Tensor> = [
                 &state.world_model,
                 &state.value_predictor,
@@ -379,13 +428,12 @@ impl Model {
             .map(Tensor::shallow_clone)
             .collect();
             let h0 = Tensor::cat(&h_levels, 0);
-            let fused = FusedLevels::new(&levels, n, h0.device());
             let queries = self.memory.as_ref().map(|mem| mem.queries(&obs, belief));
             let cx = StepContext {
-                fused: &fused,
+                fused,
                 controller,
                 x_kv: &Tensor::stack(&x_kv, 0),
-                read_w: read_w.as_ref(),
+                read_w: ckv.read_w.as_ref(),
                 keep_task: &keep_task,
                 task_flags: &task_flags,
                 epi_flags: &epi_flags,
@@ -635,10 +683,32 @@ impl Model {
         inputs: &SequenceInputs,
         greedy: bool,
     ) -> ActOutput {
+        self.act_impl(state, inputs, greedy, None)
+    }
+
+    /// `act` with weight-derived tensors from `prepare` (built after the
+    /// last weight change, for this batch size).
+    pub fn act_prepared(
+        &self,
+        prepared: &Prepared,
+        state: &mut RecurrentState,
+        inputs: &SequenceInputs,
+        greedy: bool,
+    ) -> ActOutput {
+        self.act_impl(state, inputs, greedy, Some(prepared))
+    }
+
+    fn act_impl(
+        &self,
+        state: &mut RecurrentState,
+        inputs: &SequenceInputs,
+        greedy: bool,
+        prepared: Option<&Prepared>,
+    ) -> ActOutput {
         tch::no_grad(|| {
             // The state's memory tensors are updated in place: they belong to
             // `state`, which is replaced by the result right after.
-            let (output, new_state) = self.forward_impl(inputs, state, true);
+            let (output, new_state) = self.forward_impl(inputs, state, true, prepared);
             *state = new_state;
             let logits = output.logits.get(0); // [N, 7]
             let actions = if greedy {
@@ -661,6 +731,27 @@ impl Model {
             }
         })
     }
+}
+
+/// What a forward pass derives from the weights alone (see
+/// [`Model::prepare`]).
+#[derive(Debug)]
+pub struct Prepared<'m> {
+    n: i64,
+    levels: Vec<&'m BrimLevel>,
+    sar: SarBank<'m>,
+    fused: Option<FusedLevels>,
+    controller: Option<ControllerKv>,
+}
+
+/// The controller's key/value map split into its base-input part and its
+/// memory-readout part.
+#[derive(Debug)]
+struct ControllerKv {
+    /// `[kv, base]`.
+    base_w: Tensor,
+    /// `[L, kv, mem]`, zero for the other levels.
+    read_w: Option<Tensor>,
 }
 
 /// What the levels loop needs besides the memory.
