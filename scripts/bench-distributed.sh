@@ -38,8 +38,9 @@ port_from() {  # waits for RUN_DIR/$2 and prints its port
     echo "no $2 in $1" >&2; exit 1
 }
 
-# phase NAME EXTRA_LEARNER_FLAGS...: prints "frames seconds" measured over
-# $secs seconds after the first frame arrived, plus the last scrape.
+# phase NAME EXTRA_LEARNER_FLAGS...: prints "frames seconds" between the first
+# and the last change of the frame counter within $secs seconds, and keeps the
+# last scrape.
 phase() {
     local name=$1; shift
     local dir=$work/$name
@@ -59,18 +60,27 @@ phase() {
         [[ $f0 -gt 0 ]] && break
         sleep 0.5
     done
+    # The frame counter moves in whole updates while training: measure
+    # between two moments it moved (polled every 0.25 s), not over a fixed
+    # window, so the rate is not quantised to one update per window.
     local t0; t0=$(date +%s.%N)
-    sleep "$secs"
-    local text; text=$(scrape "$mport")
-    local t1; t1=$(date +%s.%N)
-    local f1; f1=$(value "$text" bimrl_frames_total)
+    local end; end=$(echo "$t0 + $secs" | bc -l)
+    local f1=$f0 t1=$t0 text now f
+    while :; do
+        sleep 0.25
+        text=$(scrape "$mport")
+        now=$(date +%s.%N)
+        f=$(value "$text" bimrl_frames_total); f=${f:-$f1}
+        if [[ $f -gt $f1 ]]; then f1=$f; t1=$now; fi
+        (( $(echo "$now >= $end" | bc -l) )) && break
+    done
     kill "$ap" "$lp" 2>/dev/null || true
     wait "$ap" "$lp" 2>/dev/null || true
     echo "$((f1 - f0)) $(echo "$t1 - $t0" | bc -l)"
     printf '%s\n' "$text" >"$dir/last.metrics"
 }
 
-echo "[bench] $variant on $env_id, 1 actor x $num_envs envs, ${secs}s per phase, $(nproc) cores"
+echo "[bench] $variant on $env_id, 1 actor x $num_envs envs, ${secs}s per phase, $(getconf _NPROCESSORS_ONLN) cores"
 read -r tf ts < <(phase train)
 shares=$(grep '^bimrl_learner_time_share' "$work/train/last.metrics" || true)
 updates=$(value "$(cat "$work/train/last.metrics")" bimrl_updates_total)

@@ -11,6 +11,7 @@ use tch::Device;
 use tonic_health::pb::health_check_response::ServingStatus;
 
 use crate::config::TrainConfig;
+use crate::service::DEFAULT_INITIAL_CREDITS;
 
 /// Command line of `learner`.
 #[derive(Parser, Debug)]
@@ -79,6 +80,12 @@ pub struct Args {
     /// versions before they are trained on.
     #[arg(long, default_value_t = 0)]
     pub queue_capacity: usize,
+    /// Queue slots one actor may hold as credits, i.e. tasks it may have in
+    /// flight. Enough to stream a round of tasks without a round trip per
+    /// task; fewer spreads a small queue more evenly over many actors.
+    #[arg(long, default_value_t = DEFAULT_INITIAL_CREDITS,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    pub actor_credits: u32,
     /// Benchmarking: accept trajectories and drop them without training, so
     /// the actors are the bottleneck.
     #[arg(long, hide = true)]
@@ -267,6 +274,7 @@ pub fn run(args: Args) -> Result<()> {
         keep_checkpoints: args.keep_checkpoints as usize,
         discard: args.discard,
         queue_capacity: args.queue_capacity,
+        actor_credits: args.actor_credits,
     };
     tracing::info!(
         variant = %cfg.run.variant,

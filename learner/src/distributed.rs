@@ -38,9 +38,7 @@ use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::eval::EvalResult;
 use crate::metrics::{serve_metrics, Metrics};
-use crate::service::{
-    serve, Channels, PolicySnapshot, ServiceConfig, Submitted, TlsIdentity, DEFAULT_INITIAL_CREDITS,
-};
+use crate::service::{serve, Channels, PolicySnapshot, ServiceConfig, Submitted, TlsIdentity};
 use crate::trainer::{evaluate_if_due, train_returns, write_csv_row, CurvePoint, CSV_HEADER};
 use crate::update::Learner;
 
@@ -76,6 +74,8 @@ pub struct DistributedOptions {
     /// Trajectory queue slots (the credit pool of all actors); 0 picks
     /// `tasks_per_update + 16`.
     pub queue_capacity: usize,
+    /// Credits (queue slots) one actor stream may hold.
+    pub actor_credits: u32,
 }
 
 /// What the trainer thread reports once its learner exists.
@@ -278,7 +278,7 @@ pub fn run_distributed(
         max_policy_lag: opts.max_policy_lag,
         auth_token: opts.auth_token.clone(),
         max_message_bytes: common::wire::DEFAULT_MAX_MESSAGE_BYTES,
-        initial_credits: DEFAULT_INITIAL_CREDITS,
+        initial_credits: opts.actor_credits,
     };
     let run_dir = run_dir.to_owned();
     let served = runtime.block_on(async move {

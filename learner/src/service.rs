@@ -57,10 +57,11 @@ pub const TLS_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
 /// After the shutdown signal, connections get this long to close before
 /// `serve` returns anyway.
 pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
-/// Credits granted to a fresh stream (each backed by a queue slot once
-/// available): two lets an actor send its next task while the learner
-/// answers the previous one, without hoarding the pool.
-pub const DEFAULT_INITIAL_CREDITS: u32 = 2;
+/// Credits a stream holds (each backed by a queue slot once available):
+/// 16 lets an actor stream a round of tasks with 16 in flight instead of
+/// waiting a round trip per task (with 2, sending 64 tasks took longer
+/// than playing them), while a default queue still serves several actors.
+pub const DEFAULT_INITIAL_CREDITS: u32 = 16;
 /// Longest accepted `actor_id`, in bytes.
 pub const MAX_ACTOR_ID_BYTES: usize = 128;
 /// A handshake never followed by a trajectory stream stops counting as a

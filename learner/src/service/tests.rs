@@ -28,7 +28,8 @@ fn config() -> ServiceConfig {
         max_policy_lag: 2,
         auth_token: None,
         max_message_bytes: wire::DEFAULT_MAX_MESSAGE_BYTES,
-        initial_credits: DEFAULT_INITIAL_CREDITS,
+        // These tests read the stream's grants one by one: keep them few.
+        initial_credits: 2,
     }
 }
 
