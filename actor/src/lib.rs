@@ -10,15 +10,15 @@
 //! Per session (see [`client::run_with_reconnect`]): handshake, build the
 //! model the learner announced in `RunInfo.model_config`, download the
 //! newest weights, then repeat: play one round of `num_envs` whole tasks
-//! with one set of weights ([`Sampler::run_round`]), send the round's tasks
-//! (each send waits for a credit), and only then, at the task boundary,
-//! swap in newer weights if the learner announced a version other than the
-//! one acting. The round runs synchronously on the runtime thread inside
-//! `block_in_place` (libtorch inference is CPU-bound and must not stall the
-//! runtime's IO tasks, which keep reading acks and policy notices on the
-//! other worker); sending is async. Keeping the round and the sends apart
-//! costs a few milliseconds per round on loopback and keeps every task on
-//! one policy version from its first step to its last.
+//! with one set of weights ([`Sampler::run_round`]) on a blocking thread
+//! (libtorch inference is CPU-bound and must not stall the runtime's IO
+//! tasks, which keep reading acks and policy notices) while the session
+//! task streams the previous round's tasks (each send waits for a credit);
+//! when both are done, at the task boundary, swap in newer weights if the
+//! learner announced a version other than the one acting. Every task is
+//! played by one policy version from its first step to its last, and the
+//! sends (a round trip per credit) overlap the next round instead of
+//! delaying it; a round's tasks reach the learner one round later.
 //!
 //! On a disconnect the session's sampler and unsent tasks are dropped (the
 //! learner never sees a task spanning two sessions), the client backs off
@@ -52,7 +52,8 @@ use common::sampler::{Sampler, SeedStream};
 use tch::Device;
 use tokio::sync::watch;
 
-use client::{run_with_reconnect, Backoff, ClientError, Session, SessionConfig};
+use client::{run_with_reconnect, Backoff, ClientError, Session, SessionConfig, TrajectorySender};
+use common::rollout::TaskTrajectory;
 
 /// Seed-stream slots: actor `slot` plays the seeds `≡ slot (mod 2^24)`.
 pub const SEED_SLOTS: u64 = 1 << 24;
@@ -189,23 +190,41 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
     tracing::info!(version, env = %run.env_id, model = %run.model_config.preset, "acting");
     let mut stop = ctx.stop.clone();
     let mut last_log = Instant::now();
+    let mut unsent: Vec<TaskTrajectory> = Vec::new();
     loop {
         if *stop.borrow() {
             return Ok(());
         }
-        let mut tasks = Vec::with_capacity(ctx.num_envs);
-        tokio::task::block_in_place(|| {
-            sampler.run_round(&agent.model, version, ctx.num_envs, |t| tasks.push(t));
+        // The next round plays on a blocking thread while this task streams
+        // the previous round's tasks, so sending (and waiting for credits)
+        // costs the round nothing.
+        let num_envs = ctx.num_envs;
+        let round = tokio::task::spawn_blocking(move || {
+            let mut tasks = Vec::with_capacity(num_envs);
+            sampler.run_round(&agent.model, version, num_envs, |t| tasks.push(t));
+            (sampler, agent, tasks)
         });
+        let sent = send_all(
+            &mut trajectories,
+            std::mem::take(&mut unsent),
+            ctx,
+            &mut stop,
+        )
+        .await;
+        // Even after a failed send the round is awaited (≤ one round), so
+        // the seed stream's position stays exact across reconnects.
+        let (played_sampler, played_agent, tasks) = match round.await {
+            Ok(played) => played,
+            Err(e) => std::panic::resume_unwind(e.into_panic()),
+        };
+        sampler = played_sampler;
+        agent = played_agent;
         *ctx.seeds.lock().unwrap_or_else(PoisonError::into_inner) = sampler.seeds();
-        for task in tasks {
-            let frames = task.len() as u64;
-            tokio::select! {
-                sent = trajectories.send(task) => { sent?; }
-                _ = stop.wait_for(|s| *s) => return Ok(()),
-            }
-            ctx.frames_sent.fetch_add(frames, Ordering::Relaxed);
+        if sent? {
+            return Ok(());
         }
+        unsent = tasks;
+        // Between rounds no task is in flight: the only place weights change.
         let latest = policy.latest_version();
         if latest != version {
             let (got, blob) = client.fetch_weights(0).await?;
@@ -234,6 +253,25 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
             last_log = Instant::now();
         }
     }
+}
+
+/// Streams `tasks` in order, each after a credit; `Ok(true)` when a stop
+/// signal came first (the rest are dropped).
+async fn send_all(
+    trajectories: &mut TrajectorySender,
+    tasks: Vec<TaskTrajectory>,
+    ctx: &Shared,
+    stop: &mut watch::Receiver<bool>,
+) -> Result<bool, ClientError> {
+    for task in tasks {
+        let frames = task.len() as u64;
+        tokio::select! {
+            sent = trajectories.send(task) => { sent?; }
+            _ = stop.wait_for(|s| *s) => return Ok(true),
+        }
+        ctx.frames_sent.fetch_add(frames, Ordering::Relaxed);
+    }
+    Ok(false)
 }
 
 /// Runs the actor until SIGINT/SIGTERM (exit 0) or a fatal error.
