@@ -43,7 +43,7 @@ impl LevelEmbedding {
     }
 
     /// The (s, a, r) embedding parts (run together with the other levels'
-    /// and the encoder's through `layers::sar_features`).
+    /// and the encoder's through `layers::SarBank`).
     pub fn sar(&self) -> SarParts<'_> {
         SarParts {
             vision: &self.vision,
@@ -380,19 +380,8 @@ impl BrimLevel {
         }
     }
 
-    /// Whether a top-down input is expected.
-    pub fn has_top_down(&self) -> bool {
-        self.top_down.is_some()
-    }
-
-    /// The level output from unit states `[U, N, H]`.
-    pub fn output(&self, h: &Tensor) -> Tensor {
-        let n = h.size()[1];
-        self.output_flat(&h.transpose(0, 1).reshape([n, -1]))
-    }
-
     /// The level output from flattened unit states `[M, U·H]`.
-    pub fn output_flat(&self, flat: &Tensor) -> Tensor {
+    pub fn output(&self, flat: &Tensor) -> Tensor {
         self.out2.forward(&self.out1.forward(flat).relu())
     }
 }

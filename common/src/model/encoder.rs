@@ -41,7 +41,7 @@ impl Encoder {
     }
 
     /// The (s, a, r) embedding parts (run together with the BRIM levels'
-    /// through `layers::sar_features`).
+    /// through `layers::SarBank`).
     pub fn sar(&self) -> SarParts<'_> {
         SarParts {
             vision: &self.vision,

@@ -73,6 +73,9 @@ impl LinearStack {
     }
 }
 
+/// Features after SimpleVision's convolution: 8 channels × 3 × 3.
+const CONV_FEATURES: i64 = 72;
+
 /// `SimpleVision(d)`: Conv2d(3→8, k5) → ReLU → Linear(72→64) → ReLU →
 /// Linear(64→d−1), then the done flag appended (the reference appended
 /// obs[146] by mistake; bimrl-spec.md D9).
@@ -89,7 +92,7 @@ impl SimpleVision {
         let conv_cfg = nn::ConvConfig::default();
         SimpleVision {
             conv: nn::conv2d(&path / "conv", 3, 8, 5, conv_cfg),
-            fc1: linear(&path / "fc1", 72, 64, 1.0),
+            fc1: linear(&path / "fc1", CONV_FEATURES, 64, 1.0),
             fc2: linear(&path / "fc2", 64, out - 1, 1.0),
         }
     }
@@ -97,14 +100,27 @@ impl SimpleVision {
     /// `obs`: `[N, 148]` (147 codes `[vx][vy][c]` + done flag) → `[N, out]`.
     pub fn forward(&self, obs: &Tensor) -> Tensor {
         let n = obs.size()[0];
-        // [N, 7, 7, 3] in [vx][vy][c] order → channels first.
-        let img = obs
-            .narrow(1, 0, OBS_DIM - 1)
-            .reshape([n, 7, 7, 3])
-            .permute([0, 3, 1, 2]);
-        let feat = self.conv.forward(&img).relu().reshape([n, 72]);
+        let feat = self
+            .conv
+            .forward(&Self::image(obs))
+            .relu()
+            .reshape([n, CONV_FEATURES]);
         let feat = self.fc2.forward(&self.fc1.forward(&feat).relu());
-        Tensor::cat(&[feat, obs.narrow(1, OBS_DIM - 1, 1)], 1)
+        Tensor::cat(&[feat, Self::done_flag(obs)], 1)
+    }
+
+    /// The image of `obs [N, 148]` channels first, `[N, 3, 7, 7]` (the
+    /// codes are stored `[vx][vy][c]`).
+    fn image(obs: &Tensor) -> Tensor {
+        let n = obs.size()[0];
+        obs.narrow(1, 0, OBS_DIM - 1)
+            .reshape([n, 7, 7, 3])
+            .permute([0, 3, 1, 2])
+    }
+
+    /// The done flag of `obs [N, 148]`, `[N, 1]`.
+    fn done_flag(obs: &Tensor) -> Tensor {
+        obs.narrow(1, OBS_DIM - 1, 1)
     }
 }
 
@@ -227,20 +243,15 @@ impl<'a> SarBank<'a> {
         };
         let g = self.parts.len() as i64;
         let n = obs.size()[0];
-        let img = obs
-            .narrow(1, 0, OBS_DIM - 1)
-            .reshape([n, 7, 7, 3])
-            .permute([0, 3, 1, 2]);
         // [M, 8G, 3, 3] → [G, M, 72], each module's 72 features in its own order.
-        let feat = img
+        let feat = SimpleVision::image(obs)
             .conv2d(&w.conv_w, Some(&w.conv_b), [1, 1], [0, 0], [1, 1], 1)
             .relu()
-            .reshape([n, g, 72])
+            .reshape([n, g, CONV_FEATURES])
             .transpose(0, 1);
         let hidden = w.b1.baddbmm(&feat, &w.w1, 1, 1).relu();
         let vision = w.b2.baddbmm(&hidden, &w.w2, 1, 1);
-        let done = obs
-            .narrow(1, OBS_DIM - 1, 1)
+        let done = SimpleVision::done_flag(obs)
             .unsqueeze(0)
             .expand([g, n, 1], false);
         // The 1 → A maps as broadcast products: [1, M, 1] · [G, 1, A] + [G, 1, A].
@@ -416,5 +427,45 @@ impl RunningNorm {
             self.var.copy_(&new_var);
             self.count.copy_(&total);
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Agent, ModelConfig};
+    use tch::Device;
+
+    #[test]
+    fn stacked_embeddings_equal_each_module_run_alone() {
+        let agent = Agent::new(&ModelConfig::bimrl(8), Device::Cpu, 4);
+        let m = &agent.model;
+        let mut parts = vec![m.encoder.sar()];
+        parts.extend(
+            [&m.world_model, &m.value_predictor, &m.controller]
+                .into_iter()
+                .flatten()
+                .map(|l| l.embedding.sar()),
+        );
+        let bank = SarBank::new(parts.clone());
+        assert!(bank.stacked.is_some(), "equal sizes must be stacked");
+        tch::manual_seed(2);
+        let opts = (Kind::Float, Device::Cpu);
+        let obs = Tensor::cat(
+            &[
+                Tensor::randint(11, [6, OBS_DIM - 1], opts),
+                Tensor::randint(2, [6, 1], opts),
+            ],
+            1,
+        );
+        let prev_action = Tensor::randint(7, [6, 1], opts);
+        let reward = Tensor::rand([6, 1], opts);
+        let got = bank.forward(&obs, &prev_action, &reward);
+        assert_eq!(got.len(), parts.len());
+        for (i, (g, p)) in got.iter().zip(&parts).enumerate() {
+            let want = p.forward(&obs, &prev_action, &reward);
+            let diff = (g - &want).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "module {i}: off by {diff}");
+        }
     }
 }

@@ -727,16 +727,12 @@ pub fn hebbian_update(
 /// filled slots (`keys [N, L, K]`, `filled [N, L]`), 0 where fewer than `k`
 /// slots are filled: the newness factor α_t of the intrinsic reward.
 pub fn kth_nearest_distance(keys: &Tensor, filled: &Tensor, query: &Tensor, k: i64) -> Tensor {
-    // Actors call this every step: few calls, k = 1 as a plain minimum.
+    // Actors call this every step: few calls.
     let dist = (keys - query.unsqueeze(1))
         .norm_scalaropt_dim(2.0, [2i64].as_slice(), false)
         .masked_fill(&filled.eq(0.0), f64::INFINITY);
     let kk = k.min(dist.size()[1]);
-    let kth = if kk == 1 {
-        dist.amin([1i64].as_slice(), false)
-    } else {
-        dist.topk(kk, 1, false, true).0.select(1, kk - 1)
-    };
+    let (kth, _) = dist.kthvalue(kk, 1, false);
     let short = filled.sum_dim_intlist(1, false, Kind::Float).lt(k as f64);
     kth.masked_fill(&short, 0.0)
 }

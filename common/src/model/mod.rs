@@ -303,7 +303,6 @@ impl Model {
             n,
             fused: (!levels.is_empty()).then(|| FusedLevels::new(&levels, n, device)),
             sar: SarBank::new(parts),
-            levels,
             controller,
         }
     }
@@ -327,7 +326,6 @@ impl Model {
                 &owned
             }
         };
-        let levels = &prep.levels;
         let m = t_len * n;
         let obs =
             Self::observation_vector(&inputs.images, &inputs.episode_start, &inputs.task_start)
@@ -395,7 +393,7 @@ impl Model {
             (&self.controller, &prep.fused, &prep.controller)
         {
             let belief = belief.as_ref().expect("BRIM models are VAEs");
-            let mut x_kv = Vec::with_capacity(levels.len());
+            let mut x_kv = Vec::with_capacity(3);
             if let Some(level) = &self.world_model {
                 let z = sample.as_ref().expect("BRIM models are VAEs").detach();
                 let emb = level
@@ -469,7 +467,7 @@ impl Model {
                 _ => self.levels_loop(&cx, &h0, LoopMemory::None),
             };
             let units = controller.cell.units();
-            let mut outs = pass.level_outs;
+            let mut outs = self.level_outputs(&cx, &pass);
             let mut level_state = pass.h.split(units, 0).into_iter();
             if self.world_model.is_some() {
                 new_state.world_model = level_state.next();
@@ -531,8 +529,8 @@ impl Model {
         let t_len = cx.task_flags.len();
         let fused = cx.fused;
         let units = cx.controller.cell.units();
-        let ctrl = (fused.levels() - 1) * units;
         let lv = fused.levels();
+        let ctrl = (lv - 1) * units;
         let hd = cx.controller.cell.unit_hidden();
         let kv = cx.x_kv.size()[2];
         // Batch innermost inside the loop (see `FusedLevels`): [L, kv, N]
@@ -611,37 +609,48 @@ impl Model {
             h = fused.step(&x_t, &h).hidden;
             if let (Some(mem), Some(ms), Some(q)) = (mem, mem_state.as_mut(), q_steps.as_ref()) {
                 // The write needs this step's o3 now.
-                let o3 = cx.controller.output_flat(&flat_controller(&h));
+                let o3 = cx.controller.output(&flat_controller(&h));
                 written.push(mem.write(ms, &q[ti], &o3, exclusive));
                 outs.push(o3);
             }
             after.push(h.shallow_clone());
         }
-        // Every level's outputs in one call per level: [T, L·U, H, N] →
-        // [L, T·N, U·H].
-        let flat = Tensor::stack(&after, 0)
-            .view([t_len as i64, lv, units * hd, n])
-            .permute([1, 0, 3, 2])
-            .reshape([lv, t_len as i64 * n, units * hd]);
-        let mut level_outs: Vec<Tensor> = [&self.world_model, &self.value_predictor]
-            .into_iter()
-            .flatten()
-            .enumerate()
-            .map(|(i, level)| level.output_flat(&flat.get(i as i64)))
-            .collect();
-        level_outs.push(if outs.is_empty() {
-            cx.controller.output_flat(&flat.get(lv - 1))
-        } else {
-            Tensor::cat(&outs, 0)
-        });
         LevelsPass {
             h: h.transpose(1, 2).contiguous(),
-            level_outs,
+            after,
+            controller_outs: outs,
             reads,
             values: (!written.is_empty()).then(|| Tensor::cat(&written, 0)),
             memory: mem_state,
             events,
         }
+    }
+
+    /// Every level's outputs `[T·N, out]` of a pass, in level order, one call
+    /// per level (the controller's come from the pass when a live memory
+    /// needed them per step). Only the pass whose outputs are used pays.
+    fn level_outputs(&self, cx: &StepContext, pass: &LevelsPass) -> Vec<Tensor> {
+        let lv = cx.fused.levels();
+        let units = cx.controller.cell.units();
+        let hd = cx.controller.cell.unit_hidden();
+        let (t_len, n) = (pass.after.len() as i64, cx.n);
+        // [T, L·U, H, N] → [L, T·N, U·H].
+        let flat = Tensor::stack(&pass.after, 0)
+            .view([t_len, lv, units * hd, n])
+            .permute([1, 0, 3, 2])
+            .reshape([lv, t_len * n, units * hd]);
+        let mut outs: Vec<Tensor> = [&self.world_model, &self.value_predictor]
+            .into_iter()
+            .flatten()
+            .enumerate()
+            .map(|(i, level)| level.output(&flat.get(i as i64)))
+            .collect();
+        outs.push(if pass.controller_outs.is_empty() {
+            cx.controller.output(&flat.get(lv - 1))
+        } else {
+            Tensor::cat(&pass.controller_outs, 0)
+        });
+        outs
     }
 
     /// The second pass's memory readout tokens of every step, in batched
@@ -655,8 +664,8 @@ impl Model {
         t_len: i64,
         n: i64,
     ) -> ReadoutTokens {
-        let o3_fixed = first.level_outs.last().expect("controller outputs"); // [T·N, V]
-        let (epi_values, hebb_values) = mem.encode_values(o3_fixed);
+        let o3_fixed = Tensor::cat(&first.controller_outs, 0); // [T·N, V]
+        let (epi_values, hebb_values) = mem.encode_values(&o3_fixed);
         let episode = episode_start.cumsum(0, Kind::Float).transpose(0, 1); // [N, T]
         let (ek, ev) = mem.episodic_tokens(q, &epi_values, &episode, t_len, n);
         let (keys, values) = if mem.hebbian() {
@@ -738,7 +747,6 @@ impl Model {
 #[derive(Debug)]
 pub struct Prepared<'m> {
     n: i64,
-    levels: Vec<&'m BrimLevel>,
     sar: SarBank<'m>,
     fused: Option<FusedLevels>,
     controller: Option<ControllerKv>,
@@ -761,7 +769,7 @@ struct StepContext<'a> {
     /// `[L, T·N, key + value]` bottom-up candidates of every level (the
     /// controller's without its memory readout part).
     x_kv: &'a Tensor,
-    /// `[L, mem, key + value]` the controller's map of the memory readout
+    /// `[L, key + value, mem]` the controller's map of the memory readout
     /// (zero for the other levels).
     read_w: Option<&'a Tensor>,
     keep_task: &'a Tensor,
@@ -796,8 +804,11 @@ struct ReadoutTokens {
 struct LevelsPass {
     /// Fused unit states after the last step `[L·U, N, H]`.
     h: Tensor,
-    /// `[T·N, out]` outputs of each present level, in level order.
-    level_outs: Vec<Tensor>,
+    /// Fused unit states after each step `[L·U, H, N]`.
+    after: Vec<Tensor>,
+    /// `[N, V]` controller outputs of each step (live memory only: its
+    /// writes need them).
+    controller_outs: Vec<Tensor>,
     reads: Vec<Tensor>,
     values: Option<Tensor>,
     memory: Option<memory::MemoryState>,
