@@ -38,7 +38,6 @@
 
 pub mod client;
 
-use std::io::Cursor;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -175,9 +174,8 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
     let mut agent = Agent::new(&run.model_config, ctx.device, seed_base as i64);
     let (mut version, blob) = client.fetch_weights(0).await?;
     agent
-        .vs
-        .load_from_stream(Cursor::new(blob))
-        .map_err(|e| incompatible(format!("weights do not load: {e}")))?;
+        .load_weights_blob(&blob)
+        .map_err(|e| incompatible(format!("weights version {version} do not load: {e}")))?;
     let start_seeds = *ctx.seeds.lock().unwrap_or_else(PoisonError::into_inner);
     let mut sampler = Sampler::new(
         &agent.model,
@@ -201,8 +199,8 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         let num_envs = ctx.num_envs;
         let round = tokio::task::spawn_blocking(move || {
             let mut tasks = Vec::with_capacity(num_envs);
-            sampler.run_round(&agent.model, version, num_envs, |t| tasks.push(t));
-            (sampler, agent, tasks)
+            let played = sampler.run_round(&agent.model, version, num_envs, |t| tasks.push(t));
+            (sampler, agent, tasks, played)
         });
         let sent = send_all(
             &mut trajectories,
@@ -213,12 +211,16 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         .await;
         // Even after a failed send the round is awaited (≤ one round), so
         // the seed stream's position stays exact across reconnects.
-        let (played_sampler, played_agent, tasks) = match round.await {
+        let (played_sampler, played_agent, tasks, played) = match round.await {
             Ok(played) => played,
             Err(e) => std::panic::resume_unwind(e.into_panic()),
         };
         sampler = played_sampler;
         agent = played_agent;
+        if let Err(err) = played {
+            // Weights that act badly: reconnect and fetch them again.
+            return Err(incompatible(err.to_string()));
+        }
         *ctx.seeds.lock().unwrap_or_else(PoisonError::into_inner) = sampler.seeds();
         if sent? {
             return Ok(());
@@ -229,9 +231,8 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         if latest != version {
             let (got, blob) = client.fetch_weights(0).await?;
             agent
-                .vs
-                .load_from_stream(Cursor::new(blob))
-                .map_err(|e| incompatible(format!("weights do not load: {e}")))?;
+                .load_weights_blob(&blob)
+                .map_err(|e| incompatible(format!("weights version {got} do not load: {e}")))?;
             version = got;
         }
         if policy.is_closed() {

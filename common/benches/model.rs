@@ -59,7 +59,7 @@ fn bench_act(c: &mut Criterion) {
                     task_start: inputs.task_start.narrow(0, t, 1),
                     latent_noise: inputs.latent_noise.narrow(0, t, 1),
                 };
-                let out = agent.model.act(&mut state, &step, false);
+                let out = agent.model.act(&mut state, &step, false).expect("act");
                 t = (t + 1) % MAX_STEPS;
                 out.actions
             })

@@ -15,8 +15,14 @@ pub type PolicyVersion = u64;
 /// Step `t` observes `images[t]` (the observation the action was chosen on),
 /// takes `actions[t]` and receives `rewards[t]` (extrinsic). `episode_start[t]`
 /// marks the first step of an episode (step 0 always). `terminal_images` holds
-/// the terminal observation of every episode end, in order (the env resets to
-/// the layout's start right after it, so it is not among `images`).
+/// the terminal observation of every episode end, in order.
+///
+/// At an episode start inside a task (t > 0) `images[t]` is the previous
+/// episode's terminal observation, which the model sees with its done flag
+/// set; the env was already reset, so `actions[t]` is the new episode's first
+/// action (VariBAD's BAMDP, bimrl-spec.md D20). The reset episode's first
+/// observation is never shown: it equals the task's first one. Only the last
+/// episode's terminal observation is not among `images`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TaskTrajectory {
     /// Registered env id.

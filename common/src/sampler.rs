@@ -10,7 +10,7 @@
 use tch::{Device, Kind, Tensor};
 
 use crate::minigrid::{Action, EnvSpec, MetaTask, IMAGE_LEN};
-use crate::model::{Model, RecurrentState, SequenceInputs, OBS_DIM};
+use crate::model::{ActError, Model, RecurrentState, SequenceInputs, OBS_DIM};
 use crate::rollout::{PolicyVersion, TaskTrajectory};
 
 /// Where task seeds come from: `start, start + stride, …` (training and
@@ -180,13 +180,15 @@ impl Sampler {
     /// Plays until `n_tasks` tasks have finished with `model` (version
     /// `version`), handing each to `on_task` as it finishes. Slots start new
     /// tasks only while fewer than `n_tasks` have been started in this round.
+    /// Returns the frames played; a step whose logits are non-finite ends
+    /// the round with an error (its unfinished tasks are dropped).
     pub fn run_round(
         &mut self,
         model: &Model,
         version: PolicyVersion,
         n_tasks: usize,
         mut on_task: impl FnMut(TaskTrajectory),
-    ) -> usize {
+    ) -> Result<usize, SampleError> {
         let n = self.num_envs();
         let mut started = 0;
         let mut finished = 0;
@@ -208,7 +210,7 @@ impl Sampler {
         let prepared = tch::no_grad(|| model.prepare(n as i64, self.device));
         while finished < n_tasks {
             for (slot, rec) in self.recordings.iter().enumerate() {
-                let obs = &self.tasks[slot].observation().image;
+                let obs = &agent_view(&self.tasks[slot], rec.as_ref()).image;
                 for (dst, &src) in images[slot * IMAGE_LEN..(slot + 1) * IMAGE_LEN]
                     .iter_mut()
                     .zip(obs.iter())
@@ -247,7 +249,17 @@ impl Sampler {
                     .to_device(self.device),
                 latent_noise: noise.shallow_clone(),
             };
-            let out = model.act_prepared(&prepared, &mut self.state, &inputs, self.greedy);
+            let out = model
+                .act_prepared(&prepared, &mut self.state, &inputs, self.greedy)
+                .map_err(|source| {
+                    // The round is lost: no half-recorded task may survive it.
+                    self.abandon();
+                    SampleError {
+                        env_id: self.spec.id,
+                        version,
+                        source,
+                    }
+                })?;
             let actions =
                 Vec::<i64>::try_from(out.actions.to_device(Device::Cpu)).expect("actions");
             let log_probs =
@@ -262,9 +274,9 @@ impl Sampler {
                 };
                 let action =
                     Action::from_index(actions[slot] as usize).expect("policy samples 0..7");
+                let seen = agent_view(&self.tasks[slot], Some(rec)).image;
                 let traj = &mut rec.traj;
-                traj.images
-                    .extend_from_slice(&self.tasks[slot].observation().image);
+                traj.images.extend_from_slice(&seen);
                 traj.actions.push(action as u8);
                 traj.episode_start.push(rec.episode_start);
                 traj.behaviour_log_probs.push(log_probs[slot]);
@@ -334,6 +346,93 @@ impl Sampler {
                 }
             }
         }
-        frames
+        Ok(frames)
+    }
+}
+
+/// A round that could not be played.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("acting on {env_id} with policy version {version}: {source}")]
+pub struct SampleError {
+    /// The env id of the tasks.
+    pub env_id: &'static str,
+    /// The weights' version.
+    pub version: PolicyVersion,
+    /// Why.
+    #[source]
+    pub source: ActError,
+}
+
+/// What the agent observes before its next action. After an episode end
+/// inside a task that is the terminal observation (with the done flag set by
+/// the model), not the reset episode's first one: as in VariBAD's BAMDP
+/// wrapper, the env has already been reset and the action chosen on the
+/// terminal observation is the new episode's first (bimrl-spec.md D20).
+fn agent_view<'t>(task: &'t MetaTask, rec: Option<&Recording>) -> &'t crate::minigrid::Observation {
+    match rec {
+        Some(rec) if rec.episode_start && !rec.task_start => task.terminal_observation(),
+        _ => task.observation(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::minigrid::{lookup, MiniGridEnv};
+    use crate::model::{Agent, ModelConfig};
+
+    /// Replays every recorded task on a fresh env: each record's image must be
+    /// what the agent really saw (the terminal observation at an episode
+    /// start inside a task), and each action must be applied to the env as
+    /// it then was (the reset episode after a boundary).
+    #[test]
+    fn records_show_the_terminal_observation_and_act_on_the_reset_episode() {
+        let spec = lookup("MiniGrid-Empty-5x5-v0").expect("env");
+        let cfg = ModelConfig::preset("bimrl", i64::from(spec.max_steps)).expect("preset");
+        let agent = Agent::new(&cfg, Device::Cpu, 4);
+        // Short episodes: random play on a small room truncates at max_steps
+        // or reaches the goal, so every task crosses episode boundaries.
+        let mut sampler = Sampler::new(
+            &agent.model,
+            spec,
+            3,
+            4,
+            SeedStream::training(5, 1),
+            Device::Cpu,
+        );
+        let mut tasks = Vec::new();
+        sampler
+            .run_round(&agent.model, 0, 4, |t| tasks.push(t))
+            .expect("round");
+        let mut boundaries = 0;
+        for task in &tasks {
+            let mut env = MiniGridEnv::new(spec);
+            let mut want = *env.reset(Some(task.seed));
+            let mut terminal = 0;
+            for t in 0..task.len() {
+                let image = &task.images[t * IMAGE_LEN..(t + 1) * IMAGE_LEN];
+                assert_eq!(image, &want.image[..], "seed {} step {t}", task.seed);
+                let action = Action::from_index(task.actions[t] as usize).expect("action");
+                let step = env.step(action);
+                assert_eq!(step.reward as f32, task.rewards[t]);
+                want = *env.observation();
+                if step.done() {
+                    let recorded =
+                        &task.terminal_images[terminal * IMAGE_LEN..(terminal + 1) * IMAGE_LEN];
+                    assert_eq!(recorded, &want.image[..]);
+                    terminal += 1;
+                    if t + 1 < task.len() {
+                        assert!(task.episode_start[t + 1]);
+                        boundaries += 1;
+                        // The agent sees `want` (terminal) next, but acts on the reset env.
+                        env.reset(Some(task.seed));
+                    }
+                } else if t + 1 < task.len() {
+                    assert!(!task.episode_start[t + 1]);
+                }
+            }
+            assert_eq!(terminal, 3, "seed {}", task.seed);
+        }
+        assert_eq!(boundaries, 8);
     }
 }

@@ -61,7 +61,7 @@ fn main() -> anyhow::Result<()> {
             learner.version(),
             cfg.sampler.tasks_per_update,
             |t| tasks.push(t),
-        );
+        )?;
         let t1 = Instant::now();
         let stats = learner.update(&tasks);
         let t2 = Instant::now();

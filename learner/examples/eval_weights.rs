@@ -20,7 +20,7 @@ fn main() -> anyhow::Result<()> {
     let agent = Agent::load(Path::new(dir), Device::Cpu)?;
     let spec = lookup(env)?;
     for greedy in [true, false] {
-        let r = evaluate(&agent.model, spec, episodes, tasks, greedy, 0, Device::Cpu);
+        let r = evaluate(&agent.model, spec, episodes, tasks, greedy, 0, Device::Cpu)?;
         let fmt = |v: &[f64]| {
             v.iter()
                 .map(|x| format!("{x:.3}"))

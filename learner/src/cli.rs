@@ -27,8 +27,8 @@ pub struct Args {
     /// TOML file overriding configs/bimrl.toml (any subset of its fields).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Model variant: bimrl, bimrl-no-memory, bimrl-no-value-pred, bimrl-no-nstep,
-    /// varibad, rl2, varibad-bebold, hyperx.
+    /// Model variant: bimrl, bimrl-no-memory, bimrl-no-hebbian, bimrl-no-value-pred,
+    /// bimrl-no-nstep, varibad, rl2, varibad-bebold, hyperx.
     #[arg(long)]
     pub variant: Option<String>,
     /// MiniGrid env id of the tasks (default from the config).

@@ -84,7 +84,8 @@ pub struct OptimConfig {
     pub adam_beta1: f64,
     /// Adam β₂.
     pub adam_beta2: f64,
-    /// Anneal policy and model learning rates linearly to 0 over the budget.
+    /// Anneal policy and model learning rates linearly to 0 over the frame
+    /// budget (by frames consumed, never by updates).
     pub anneal_lr: bool,
     /// StepLR period of the Hebbian learning rate, in updates.
     pub hebb_lr_step: usize,
@@ -140,6 +141,11 @@ pub struct ValuePredictionConfig {
     pub k: usize,
     /// Target kind.
     pub target: ValueTarget,
+    /// Regress on targets z-normalised with running statistics of the
+    /// targets (the learner's, checkpointed) instead of raw returns: the
+    /// targets are returns of ×c_ext rewards and grow with success, which
+    /// let this loss swamp every other term.
+    pub normalize_targets: bool,
     /// Source times sampled per task.
     pub times: usize,
     /// Prediction times per source time.
@@ -164,8 +170,22 @@ pub struct RewardConfig {
     pub bebold_scale: f64,
     /// HyperX: initial weight of the hyper-state RND bonus.
     pub hyperx_rnd_weight: f64,
-    /// HyperX: initial weight of the VAE reconstruction-error bonus.
+    /// HyperX: initial weight of the VAE reconstruction-error bonus
+    /// (`weight_exploration_bonus_vae_error`, 1.0 in HyperX's rooms and
+    /// treasure-hunt configs).
     pub hyperx_vae_weight: f64,
+    /// HyperX: weight of the reward-decoder error inside the VAE bonus
+    /// (`rew_loss_coeff`, 1.0 in HyperX's rooms config).
+    pub hyperx_vae_reward_coef: f64,
+    /// HyperX: weight of the state-decoder error inside the VAE bonus
+    /// (`state_loss_coeff`, 1.0 in HyperX's treasure-hunt config, the one
+    /// that decodes states).
+    pub hyperx_vae_state_coef: f64,
+    /// Divide the policy's rewards by the running standard deviation of the
+    /// discounted task return and clip to ±10 (VariBAD's
+    /// `norm_rew_for_policy`, its `VecNormalize`); the encoder and the
+    /// decoders keep the raw extrinsic reward.
+    pub normalize_for_policy: bool,
     /// HyperX: fraction of the budget over which both weights anneal to 0.
     pub hyperx_anneal_fraction: f64,
 }
@@ -180,6 +200,15 @@ pub struct MemoryLossConfig {
     pub retrieval_events: usize,
     /// L2 penalty on the Hebbian meta-parameters: coef·(‖A‖ + ‖B‖).
     pub hebb_l2: f64,
+}
+
+/// What the learner does with non-finite losses or gradients.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GuardConfig {
+    /// Optimiser steps skipped in a row (non-finite loss or gradient) after
+    /// which the learner writes its last good checkpoint and stops.
+    pub max_consecutive_skips: u64,
 }
 
 /// Evaluation on held-out seeds.
@@ -214,6 +243,8 @@ pub struct TrainConfig {
     pub reward: RewardConfig,
     /// Memory losses.
     pub memory_loss: MemoryLossConfig,
+    /// Non-finite guard.
+    pub guard: GuardConfig,
     /// Evaluation.
     pub eval: EvalConfig,
 }
@@ -362,6 +393,9 @@ impl TrainConfig {
         if self.optim.hebb_lr_step == 0 {
             return Err(bad("optim.hebb_lr_step", 0, "must be at least 1"));
         }
+        if self.guard.max_consecutive_skips == 0 {
+            return Err(bad("guard.max_consecutive_skips", 0, "must be at least 1"));
+        }
         Ok(())
     }
 
@@ -369,12 +403,6 @@ impl TrainConfig {
     pub fn horizon(&self) -> usize {
         let spec = common::minigrid::lookup(&self.run.env_id).expect("validated env id");
         self.run.episodes_per_task * spec.max_steps as usize
-    }
-
-    /// Updates the frame budget allows (at least 1).
-    pub fn total_updates(&self) -> u64 {
-        let per_update = (self.sampler.tasks_per_update * self.horizon()) as u64;
-        (self.run.total_frames / per_update.max(1)).max(1)
     }
 
     /// The exploration bonus of this run's model.
@@ -386,16 +414,32 @@ impl TrainConfig {
 
 /// Per-variant changes to the defaults (the baselines' own hyperparameters,
 /// bimrl-spec.md §7 and §9).
+///
+/// Sources (paths in the authors' repositories):
+/// - `varibad`: BIMRL `config/gridworld/args_base2final_exploration_varibad.py`
+///   (c_ext 1, entropy 0.1, kl_weight 1, GRU 128, `norm_rew_for_policy=True`;
+///   also lmzintgraf/varibad `config/gridworld/args_grid_varibad.py`).
+/// - `hyperx`: the VariBAD settings plus HyperX's bonuses (lmzintgraf/hyperx
+///   `exploration/exploration_bonus.py`, `config/rooms/args_room_hyperx.py`:
+///   `norm_rew_for_policy=True`, `weight_exploration_bonus_vae_error=1`,
+///   `rew_loss_coeff=1`, bonuses annealed linearly in frames).
+/// - `varibad-bebold`: BIMRL `config/gridworld/args_base2final_exploration_BIMRL.py`
+///   (which despite its name runs VariBAD + BeBold): entropy 0.01 (line 61),
+///   kl_weight 0.1 (95), GRU 200 (105), c_ext 100 (211), BeBold scale 0.5
+///   (371), no reward normalisation (34).
+/// - `bimrl-no-hebbian`: the full model with the episodic memory only (our
+///   ablation; the L2 penalty on A, B has nothing to act on).
 fn variant_overrides(variant: &str) -> Result<String, TrainConfigError> {
     let text = match variant {
         "bimrl" | "bimrl-no-value-pred" | "bimrl-no-nstep" => "",
+        "bimrl-no-hebbian" => "[memory_loss]\nhebb_l2 = 0.0\n",
         "bimrl-no-memory" => "[memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[reward]\ncuriosity_beta = 0.0\n",
         "varibad" | "hyperx" => {
-            "[reward]\nextrinsic_scale = 1.0\ncuriosity_beta = 0.0\n[ppo]\nentropy_coef = 0.1\n[elbo]\nkl_weight = 1.0\n\
-             [memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
+            "[reward]\nextrinsic_scale = 1.0\ncuriosity_beta = 0.0\nnormalize_for_policy = true\n[ppo]\nentropy_coef = 0.1\n\
+             [elbo]\nkl_weight = 1.0\n[memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
         }
         "varibad-bebold" => {
-            "[reward]\nextrinsic_scale = 100.0\ncuriosity_beta = 0.0\n[ppo]\nentropy_coef = 0.1\n[elbo]\nkl_weight = 1.0\n\
+            "[reward]\nextrinsic_scale = 100.0\ncuriosity_beta = 0.0\n[ppo]\nentropy_coef = 0.01\n[elbo]\nkl_weight = 0.1\n\
              [memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
         }
         "rl2" => {
@@ -419,6 +463,43 @@ mod tests {
             let back: TrainConfig = toml::from_str(&cfg.to_toml()).expect("round trip");
             assert_eq!(back, cfg);
         }
+    }
+
+    #[test]
+    fn baselines_carry_their_authors_settings() {
+        let bebold = TrainConfig::for_variant("varibad-bebold").expect("bebold");
+        assert_eq!(bebold.ppo.entropy_coef, 0.01);
+        assert_eq!(bebold.elbo.kl_weight, 0.1);
+        assert_eq!(bebold.reward.extrinsic_scale, 100.0);
+        assert!(!bebold.reward.normalize_for_policy);
+        assert_eq!(bebold.model_config().expect("model").encoder.hidden, 200);
+        for v in ["varibad", "hyperx"] {
+            let cfg = TrainConfig::for_variant(v).expect(v);
+            assert!(cfg.reward.normalize_for_policy, "{v}");
+            assert_eq!(cfg.ppo.entropy_coef, 0.1, "{v}");
+            assert_eq!(cfg.elbo.kl_weight, 1.0, "{v}");
+            assert_eq!(
+                cfg.model_config().expect("model").encoder.hidden,
+                128,
+                "{v}"
+            );
+        }
+        let no_hebb = TrainConfig::for_variant("bimrl-no-hebbian").expect("no-hebbian");
+        let m = no_hebb
+            .model_config()
+            .expect("model")
+            .memory
+            .expect("memory");
+        assert!(!m.hebbian);
+        assert!(no_hebb.memory_loss.retrieval_coef > 0.0);
+        assert_eq!(no_hebb.memory_loss.hebb_l2, 0.0);
+        let no_nstep = TrainConfig::for_variant("bimrl-no-nstep").expect("no-nstep");
+        let d = no_nstep
+            .model_config()
+            .expect("model")
+            .decoders
+            .expect("decoders");
+        assert_eq!((d.n_step, d.value_n_step), (0, 2));
     }
 
     #[test]

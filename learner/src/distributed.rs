@@ -39,7 +39,9 @@ use crate::config::TrainConfig;
 use crate::eval::EvalResult;
 use crate::metrics::{serve_metrics, Metrics};
 use crate::service::{serve, Channels, PolicySnapshot, ServiceConfig, Submitted, TlsIdentity};
-use crate::trainer::{evaluate_if_due, train_returns, write_csv_row, CurvePoint, CSV_HEADER};
+use crate::trainer::{
+    csv_header, diagnostic_values, evaluate_if_due, train_returns, write_csv_row, CurvePoint,
+};
 use crate::update::Learner;
 
 /// How long the trainer waits on an empty queue before it looks at the stop
@@ -462,7 +464,7 @@ impl Trainer {
             .open(&csv_path)
             .with_context(|| format!("opening {}", csv_path.display()))?;
         if !appending {
-            writeln!(csv, "{CSV_HEADER}")?;
+            writeln!(csv, "{}", csv_header())?;
         }
         let progress = Progress {
             tty: std::io::stdout().is_terminal(),
@@ -498,8 +500,25 @@ impl Trainer {
             let train_returns = train_returns(&tasks, episodes);
             let started = Instant::now();
             let frames_before = learner.frames;
+            for t in &tasks {
+                self.metrics
+                    .observe_policy_lag(learner.version().saturating_sub(t.policy_version));
+            }
+            let skipped_before = learner.skipped.clone();
             let stats = learner.update(&tasks);
             times.update += started.elapsed().as_secs_f64();
+            for (reason, n) in &learner.skipped {
+                let new = n - skipped_before.get(reason).copied().unwrap_or(0);
+                self.metrics.add_updates_skipped(reason, new);
+            }
+            if let Err(err) = learner.health() {
+                // Never publish bad weights. Skipped steps left the weights
+                // as they were, so those are the last good ones to keep.
+                if matches!(err, crate::update::LearnerError::NonFinite { .. }) {
+                    self.checkpoint(learner, &mut times)?;
+                }
+                return Err(err).context("training stopped");
+            }
 
             let started = Instant::now();
             let blob = export_weights(&learner.agent)?;
@@ -519,9 +538,12 @@ impl Trainer {
                     m.set_loss(short, *value);
                 }
             }
+            for (name, value) in diagnostic_values(&stats) {
+                m.set_diagnostic(name, value);
+            }
             let started = Instant::now();
             if let Some(e) =
-                evaluate_if_due(&cfg, learner, spec, self.device, &mut curve, &mut last_eval)
+                evaluate_if_due(&cfg, learner, spec, self.device, &mut curve, &mut last_eval)?
             {
                 times.eval += started.elapsed().as_secs_f64();
                 for (k, r) in e.returns.iter().enumerate() {

@@ -4,7 +4,7 @@
 
 use common::minigrid::EnvSpec;
 use common::model::Model;
-use common::sampler::{Sampler, SeedStream, TaskSummary};
+use common::sampler::{SampleError, Sampler, SeedStream, TaskSummary};
 use tch::Device;
 
 /// Per-episode means over the evaluated tasks.
@@ -27,7 +27,7 @@ pub fn evaluate(
     greedy: bool,
     offset: u64,
     device: Device,
-) -> EvalResult {
+) -> Result<EvalResult, SampleError> {
     let slots = n_tasks.clamp(1, 64);
     let mut sampler = Sampler::new(
         model,
@@ -49,13 +49,13 @@ pub fn evaluate(
                 returns[k] += s.returns[k];
                 success[k] += f64::from(u8::from(s.successes[k]));
             }
-        });
+        })?;
         done += round;
     }
     let n = n_tasks.max(1) as f64;
-    EvalResult {
+    Ok(EvalResult {
         returns: returns.iter().map(|r| r / n).collect(),
         success: success.iter().map(|s| s / n).collect(),
         tasks: n_tasks,
-    }
+    })
 }

@@ -20,6 +20,9 @@
 //! | `bimrl_actors_connected` | gauge | actor incarnations registered by a handshake and not yet gone |
 //! | `bimrl_handshakes_total` | counter | handshakes answered |
 //! | `bimrl_weight_fetches_total` | counter | `GetWeights` calls served |
+//! | `bimrl_updates_skipped_total{reason}` | counter | optimiser steps skipped for a non-finite `loss` or `gradient` |
+//! | `bimrl_policy_lag` | histogram | versions between the weights that acted a task and the learner's when it trained on it, per trained task |
+//! | `bimrl_diagnostic{name}` | gauge | the latest update's diagnostics, named as the `metrics.csv` columns (`trainer::STAT_COLUMNS`): `bonus_mean`, `bonus_share`, `hebb_w_max_abs`, `hebb_w_norm`, `hebb_attention`, `belief_kl_ep1`…`belief_kl_ep4`, `policy_lag_min/mean/max`, `clipfrac_lag0`…`clipfrac_lag4plus`, `lr_policy`, `lr_model`, `updates_skipped`, `share_*` (each loss term's share of the total) |
 //!
 //! Nothing here blocks for long: counters are atomics, labelled families sit
 //! behind a `Mutex` held only to insert or read a value, so the trainer's std
@@ -67,6 +70,21 @@ pub struct Metrics {
     actors_connected: AtomicU64,
     handshakes_total: AtomicU64,
     weight_fetches_total: AtomicU64,
+    updates_skipped: Mutex<BTreeMap<&'static str, u64>>,
+    diagnostics: Mutex<BTreeMap<&'static str, f64>>,
+    policy_lag: Mutex<LagHistogram>,
+}
+
+/// Upper bounds of the `bimrl_policy_lag` buckets (versions).
+const LAG_BOUNDS: [u64; 7] = [0, 1, 2, 3, 4, 8, 16];
+
+/// A cumulative histogram of policy lags.
+#[derive(Debug, Default)]
+struct LagHistogram {
+    /// Observations ≤ each bound of [`LAG_BOUNDS`].
+    buckets: [u64; LAG_BOUNDS.len()],
+    count: u64,
+    sum: u64,
 }
 
 /// Locks a metrics map; a panic elsewhere while it was held left at worst a
@@ -124,6 +142,30 @@ impl Metrics {
     /// (a fixed label: `update`, `publish`, `receive`, `eval`, `checkpoint`).
     pub fn set_time_share(&self, section: &'static str, fraction: f64) {
         lock(&self.time_share).insert(section, fraction);
+    }
+
+    /// Counts `n` optimiser steps skipped for `reason` (`loss`, `gradient`).
+    pub fn add_updates_skipped(&self, reason: &'static str, n: u64) {
+        if n > 0 {
+            *lock(&self.updates_skipped).entry(reason).or_insert(0) += n;
+        }
+    }
+
+    /// Sets the diagnostic `name` (a `metrics.csv` column name).
+    pub fn set_diagnostic(&self, name: &'static str, value: f64) {
+        lock(&self.diagnostics).insert(name, value);
+    }
+
+    /// Records the policy lag of one trained task.
+    pub fn observe_policy_lag(&self, lag: u64) {
+        let mut h = lock(&self.policy_lag);
+        for (bucket, bound) in h.buckets.iter_mut().zip(LAG_BOUNDS) {
+            if lag <= bound {
+                *bucket += 1;
+            }
+        }
+        h.count += 1;
+        h.sum += lag;
     }
 
     // ---- written by the service ----
@@ -308,6 +350,42 @@ impl Metrics {
             "Weight downloads served.",
             load(&self.weight_fetches_total),
         );
+        let _ = writeln!(
+            out,
+            "# HELP bimrl_updates_skipped_total Optimiser steps skipped for a non-finite loss or gradient.\n# TYPE bimrl_updates_skipped_total counter"
+        );
+        for (reason, value) in lock(&self.updates_skipped).iter() {
+            let _ = writeln!(
+                out,
+                "bimrl_updates_skipped_total{{reason=\"{}\"}} {value}",
+                escape_label(reason)
+            );
+        }
+        {
+            let h = lock(&self.policy_lag);
+            let _ = writeln!(
+                out,
+                "# HELP bimrl_policy_lag Versions between the acting and the training weights, per trained task.\n# TYPE bimrl_policy_lag histogram"
+            );
+            for (bound, n) in LAG_BOUNDS.iter().zip(h.buckets) {
+                let _ = writeln!(out, "bimrl_policy_lag_bucket{{le=\"{bound}\"}} {n}");
+            }
+            let _ = writeln!(out, "bimrl_policy_lag_bucket{{le=\"+Inf\"}} {}", h.count);
+            let _ = writeln!(out, "bimrl_policy_lag_sum {}", h.sum);
+            let _ = writeln!(out, "bimrl_policy_lag_count {}", h.count);
+        }
+        let _ = writeln!(
+            out,
+            "# HELP bimrl_diagnostic The latest update's diagnostics, named as the metrics.csv columns.\n# TYPE bimrl_diagnostic gauge"
+        );
+        for (name, value) in lock(&self.diagnostics).iter() {
+            let _ = writeln!(
+                out,
+                "bimrl_diagnostic{{name=\"{}\"}} {}",
+                escape_label(name),
+                number(*value)
+            );
+        }
         out
     }
 }

@@ -58,6 +58,30 @@ impl Adam {
         self.lrs.insert(group, lr);
     }
 
+    /// A group's learning rate (0 when never set).
+    pub fn lr(&self, group: usize) -> f64 {
+        self.lrs.get(&group).copied().unwrap_or(0.0)
+    }
+
+    /// The first parameter (by name) whose gradient holds a NaN or an
+    /// infinity: the diagnosis of a non-finite update.
+    pub fn first_nonfinite_grad(&self) -> Option<&str> {
+        self.slots
+            .iter()
+            .find(|s| {
+                let g = s.param.grad();
+                g.defined() && !bool::try_from(g.isfinite().all()).unwrap_or(false)
+            })
+            .map(|s| s.name.as_str())
+    }
+
+    /// Test and drill hook: turns the first defined gradient into NaN.
+    pub fn poison_first_grad(&mut self) {
+        if let Some(s) = self.slots.iter().find(|s| s.param.grad().defined()) {
+            let _ = s.param.grad().fill_(f64::NAN);
+        }
+    }
+
     /// Steps taken.
     pub fn steps(&self) -> i64 {
         self.step
@@ -99,10 +123,17 @@ impl Adam {
                 by_module.entry(module).or_default().push(g);
             }
         }
+        // A NaN norm must surface (f64::max would drop it).
         by_module
             .into_values()
             .map(|grads| clip_norm(grads, max))
-            .fold(0.0, f64::max)
+            .fold(0.0, |a: f64, b: f64| {
+                if a.is_nan() || b.is_nan() {
+                    f64::NAN
+                } else {
+                    a.max(b)
+                }
+            })
     }
 
     /// One Adam step on every parameter with a gradient.
@@ -183,9 +214,9 @@ fn clip_norm(grads: Vec<Tensor>, max: f64) -> f64 {
     })
 }
 
-/// Linear annealing factor `1 − update/total` (never below 0).
-pub fn linear_anneal(update: u64, total: u64) -> f64 {
-    (1.0 - update as f64 / total.max(1) as f64).max(0.0)
+/// Linear annealing factor `1 − done/total` (never below 0).
+pub fn linear_anneal(done: u64, total: u64) -> f64 {
+    (1.0 - done as f64 / total.max(1) as f64).max(0.0)
 }
 
 /// StepLR factor `gamma^(update / step)`.

@@ -42,8 +42,92 @@ pub struct TrainSummary {
     pub seconds: f64,
 }
 
-/// The CSV header of `metrics.csv`.
-pub const CSV_HEADER: &str = "frames,updates,fps,train_return_ep1,train_return_ep4,eval_return_ep1,eval_return_ep2,eval_return_ep3,eval_return_ep4,eval_success_ep4,loss_total,loss_policy,loss_value,entropy,elbo_state,elbo_kl,value_prediction,memory_retrieval";
+/// The `metrics.csv` columns read from an update's statistics: (column,
+/// stats key). Tools rely on these names; a column is NaN where the variant
+/// has no such part or the update did not measure it.
+pub const STAT_COLUMNS: [(&str, &str); 41] = [
+    ("loss_total", "losses/total"),
+    ("loss_policy", "losses/policy"),
+    ("loss_value", "losses/value"),
+    ("entropy", "losses/entropy"),
+    ("elbo_state", "losses/elbo_state"),
+    ("elbo_kl", "losses/elbo_kl"),
+    ("value_prediction", "losses/value_prediction"),
+    ("memory_retrieval", "losses/memory_retrieval"),
+    ("elbo_reward", "losses/elbo_reward"),
+    ("elbo_action", "losses/elbo_action"),
+    ("hebb_l2", "losses/hebb_l2"),
+    ("rnd", "losses/rnd"),
+    ("grad_norm", "losses/grad_norm"),
+    ("approx_kl", "losses/approx_kl"),
+    ("clipfrac", "losses/clipfrac"),
+    ("bonus_mean", "reward/bonus_mean"),
+    ("bonus_share", "reward/bonus_share"),
+    ("hebb_w_max_abs", "memory/hebb_w_max_abs"),
+    ("hebb_w_norm", "memory/hebb_w_norm"),
+    ("hebb_attention", "memory/hebb_attention"),
+    ("belief_kl_ep1", "belief/kl_ep1"),
+    ("belief_kl_ep2", "belief/kl_ep2"),
+    ("belief_kl_ep3", "belief/kl_ep3"),
+    ("belief_kl_ep4", "belief/kl_ep4"),
+    ("policy_lag_min", "lag/min"),
+    ("policy_lag_mean", "lag/mean"),
+    ("policy_lag_max", "lag/max"),
+    ("clipfrac_lag0", "clipfrac_lag/0"),
+    ("clipfrac_lag1", "clipfrac_lag/1"),
+    ("clipfrac_lag2", "clipfrac_lag/2"),
+    ("clipfrac_lag3", "clipfrac_lag/3"),
+    ("clipfrac_lag4plus", "clipfrac_lag/4+"),
+    ("lr_policy", "optim/lr_policy"),
+    ("lr_model", "optim/lr_model"),
+    ("updates_skipped", "guard/skipped_total"),
+    ("share_policy", "share/policy"),
+    ("share_value", "share/value"),
+    ("share_entropy", "share/entropy"),
+    ("share_elbo", "share/elbo"),
+    ("share_value_prediction", "share/value_prediction"),
+    ("share_memory_retrieval", "share/memory_retrieval"),
+];
+
+/// Loss-term shares that [`STAT_COLUMNS`] leaves out for width; they are
+/// appended after it.
+const EXTRA_SHARE_COLUMNS: [(&str, &str); 2] = [
+    ("share_hebb_l2", "share/hebb_l2"),
+    ("share_rnd", "share/rnd"),
+];
+
+/// The header of `metrics.csv`: run columns, evaluation columns, then
+/// [`STAT_COLUMNS`] and the extra shares.
+pub fn csv_header() -> String {
+    let mut cols: Vec<&str> = vec![
+        "frames",
+        "updates",
+        "fps",
+        "train_return_ep1",
+        "train_return_ep4",
+        "eval_return_ep1",
+        "eval_return_ep2",
+        "eval_return_ep3",
+        "eval_return_ep4",
+        "eval_success_ep4",
+        "eval_gain_ep4_ep1",
+    ];
+    cols.extend(STAT_COLUMNS.iter().map(|(c, _)| *c));
+    cols.extend(EXTRA_SHARE_COLUMNS.iter().map(|(c, _)| *c));
+    cols.join(",")
+}
+
+/// The diagnostics of an update as (column name, value) pairs: the columns
+/// of [`STAT_COLUMNS`] that the update measured (what the distributed
+/// learner also exports as Prometheus gauges).
+pub fn diagnostic_values(stats: &UpdateStats) -> Vec<(&'static str, f64)> {
+    STAT_COLUMNS
+        .iter()
+        .chain(EXTRA_SHARE_COLUMNS.iter())
+        .filter(|(_, key)| !key.starts_with("losses/"))
+        .filter_map(|(col, key)| stats.get(*key).map(|v| (*col, *v)))
+        .collect()
+}
 
 /// Trains `cfg` in this process, writing into `run_dir` (created). `log`
 /// receives one progress line per update.
@@ -71,7 +155,7 @@ pub fn train_in_process(
     let csv_path = run_dir.join("metrics.csv");
     let mut csv = std::fs::File::create(&csv_path)
         .with_context(|| format!("creating {}", csv_path.display()))?;
-    writeln!(csv, "{CSV_HEADER}")?;
+    writeln!(csv, "{}", csv_header())?;
     let start = Instant::now();
     let mut curve = Vec::new();
     let episodes = cfg.run.episodes_per_task;
@@ -84,12 +168,23 @@ pub fn train_in_process(
             version,
             cfg.sampler.tasks_per_update,
             |t| tasks.push(t),
-        );
+        )?;
         let train_returns = train_returns(&tasks, episodes);
         let stats = learner.update(&tasks);
+        if let Err(err) = learner.health() {
+            // Skipped steps leave the weights as they were: those are the
+            // last good ones (unless the weights themselves went bad).
+            if matches!(err, crate::update::LearnerError::NonFinite { .. }) {
+                learner
+                    .agent
+                    .save(&run_dir.join("last-good"))
+                    .context("saving the last good weights")?;
+            }
+            return Err(err).context("training stopped");
+        }
         let secs = start.elapsed().as_secs_f64();
         let fps = learner.frames as f64 / secs.max(1e-9);
-        evaluate_if_due(&cfg, &learner, spec, device, &mut curve, &mut last_eval);
+        evaluate_if_due(&cfg, &learner, spec, device, &mut curve, &mut last_eval)?;
         write_csv_row(
             &mut csv,
             learner.frames,
@@ -145,7 +240,7 @@ pub fn train_returns(tasks: &[TaskTrajectory], episodes: usize) -> Vec<f64> {
     returns
 }
 
-/// Writes one `metrics.csv` row (columns of [`CSV_HEADER`]); evaluation
+/// Writes one `metrics.csv` row (columns of [`csv_header`]); evaluation
 /// columns are NaN before the first evaluation.
 pub fn write_csv_row(
     csv: &mut impl Write,
@@ -156,15 +251,13 @@ pub fn write_csv_row(
     eval: Option<&EvalResult>,
     stats: &UpdateStats,
 ) -> std::io::Result<()> {
-    let s = |k: &str| stats.get(k).copied().unwrap_or(f64::NAN);
     let er = |k: usize| {
         eval.and_then(|e| e.returns.get(k).copied())
             .unwrap_or(f64::NAN)
     };
     let last = train_returns.len().max(1) - 1;
-    writeln!(
-        csv,
-        "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5},{:.5}",
+    let mut row = format!(
+        "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4}",
         frames,
         updates,
         fps,
@@ -174,16 +267,16 @@ pub fn write_csv_row(
         er(1),
         er(2),
         er(last),
-        eval.and_then(|e| e.success.last().copied()).unwrap_or(f64::NAN),
-        s("losses/total"),
-        s("losses/policy"),
-        s("losses/value"),
-        s("losses/entropy"),
-        s("losses/elbo_state"),
-        s("losses/elbo_kl"),
-        s("losses/value_prediction"),
-        s("losses/memory_retrieval"),
-    )
+        eval.and_then(|e| e.success.last().copied())
+            .unwrap_or(f64::NAN),
+        er(last) - er(0),
+    );
+    for (_, key) in STAT_COLUMNS.iter().chain(EXTRA_SHARE_COLUMNS.iter()) {
+        let v = stats.get(*key).copied().unwrap_or(f64::NAN);
+        // Six significant digits: losses span 1e-6 .. 1e3, rates 1e-7 .. 1e-3.
+        row.push_str(&format!(",{v:.6e}"));
+    }
+    writeln!(csv, "{row}")
 }
 
 /// Evaluates on held-out seeds when the schedule says so (every
@@ -196,11 +289,11 @@ pub fn evaluate_if_due(
     device: Device,
     curve: &mut Vec<CurvePoint>,
     last_eval: &mut Option<EvalResult>,
-) -> Option<EvalResult> {
+) -> Result<Option<EvalResult>, common::sampler::SampleError> {
     let due = (cfg.eval.every_updates > 0 && learner.updates % cfg.eval.every_updates as u64 == 0)
         || learner.frames >= cfg.run.total_frames;
     if !due {
-        return None;
+        return Ok(None);
     }
     let e = evaluate(
         &learner.agent.model,
@@ -210,14 +303,14 @@ pub fn evaluate_if_due(
         cfg.eval.greedy,
         learner.updates * 1000,
         device,
-    );
+    )?;
     curve.push(CurvePoint {
         frames: learner.frames,
         updates: learner.updates,
         eval: e.clone(),
     });
     *last_eval = Some(e.clone());
-    Some(e)
+    Ok(Some(e))
 }
 
 /// The default run dir for a variant and env.

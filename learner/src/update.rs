@@ -14,6 +14,7 @@ use std::collections::BTreeMap;
 
 use common::minigrid::splitmix::SplitMix64;
 use common::model::decoders::Decoders;
+use common::model::layers::RunningNorm;
 use common::model::{
     action_log_probs, policy_entropy, Agent, ExplorationBonus, RecurrentState, SequenceInputs,
     SequenceOutput, GROUP_HEBB_META, GROUP_MODEL, GROUP_POLICY, OBS_DIM,
@@ -61,8 +62,72 @@ pub struct Learner {
     pub buffer: TaskBuffer,
     /// Subsampling and shuffling stream.
     pub rng: SplitMix64,
+    /// Optimiser steps skipped for a non-finite loss or gradient, by reason
+    /// (`loss`, `gradient`).
+    pub skipped: BTreeMap<&'static str, u64>,
+    /// Optimiser steps skipped in a row (0 after every applied step).
+    pub skipped_in_row: u64,
+    /// Test and drill hook: the next optimiser step's first gradient becomes
+    /// NaN (then the flag clears).
+    pub poison_next_grad: bool,
+    /// Running statistics of the level-2 value-prediction targets
+    /// (learner-only: they live in `decoders_vs`, so checkpoints keep them).
+    vp_norm: RunningNorm,
+    /// Running variance of the discounted task return of c_ext·r_ext, for
+    /// `reward.normalize_for_policy` (also in `decoders_vs`).
+    return_norm: RunningNorm,
     device: Device,
 }
+
+/// Why the learner refuses to go on.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// Too many non-finite optimiser steps in a row.
+    #[error("{count} optimiser steps in a row had a non-finite loss or gradient (limit guard.max_consecutive_skips = {limit}); see the log for the offending terms")]
+    NonFinite {
+        /// Steps skipped in a row.
+        count: u64,
+        /// The configured limit.
+        limit: u64,
+    },
+    /// The weights themselves became non-finite (never published).
+    #[error("the weights hold a non-finite value ({0}); they are not published")]
+    NonFiniteWeights(String),
+}
+
+/// Policy-lag buckets of the clip-fraction-by-lag statistics (the last one
+/// is "this many or more").
+const LAG_BUCKETS: [&str; 5] = ["0", "1", "2", "3", "4+"];
+const LAG_CLIPPED: [&str; 5] = [
+    "lagclip/clipped/0",
+    "lagclip/clipped/1",
+    "lagclip/clipped/2",
+    "lagclip/clipped/3",
+    "lagclip/clipped/4+",
+];
+const LAG_STEPS: [&str; 5] = [
+    "lagclip/steps/0",
+    "lagclip/steps/1",
+    "lagclip/steps/2",
+    "lagclip/steps/3",
+    "lagclip/steps/4+",
+];
+/// The clip fraction of tasks acted `LAG_BUCKETS[i]` versions ago.
+pub const CLIPFRAC_BY_LAG: [&str; 5] = [
+    "clipfrac_lag/0",
+    "clipfrac_lag/1",
+    "clipfrac_lag/2",
+    "clipfrac_lag/3",
+    "clipfrac_lag/4+",
+];
+/// Belief KL to the task's final posterior, by episode (1-based; the last
+/// entry also takes any later episode).
+pub const BELIEF_KL: [&str; 4] = [
+    "belief/kl_ep1",
+    "belief/kl_ep2",
+    "belief/kl_ep3",
+    "belief/kl_ep4",
+];
 
 fn named_group(
     vs: &nn::VarStore,
@@ -158,6 +223,8 @@ fn cat_outputs(parts: Vec<SequenceOutput>) -> SequenceOutput {
         memory_read: cat(&|o| o.memory_read.as_ref().map(Tensor::shallow_clone)),
         // Retrieval reads stay within a chunk's episodes: they are chunk-local.
         memory_events: None,
+        hebbian_attention: cat(&|o| o.hebbian_attention.as_ref().map(Tensor::shallow_clone)),
+        hebbian_consolidations: None,
     }
 }
 
@@ -199,6 +266,9 @@ impl Learner {
         let opt_heads = Adam::new(heads, o.adam_beta1, o.adam_beta2, o.adam_eps);
         let buffer = TaskBuffer::new(cfg.elbo.buffer_tasks);
         let rng = SplitMix64::for_seed(cfg.run.seed as u64);
+        let stats = decoders_vs.root() / "learner_stats";
+        let vp_norm = RunningNorm::new(&stats / "value_targets", 1);
+        let return_norm = RunningNorm::new(&stats / "policy_return", 1);
         let mut learner = Learner {
             cfg,
             agent,
@@ -211,6 +281,11 @@ impl Learner {
             frames: 0,
             buffer,
             rng,
+            skipped: BTreeMap::new(),
+            skipped_in_row: 0,
+            poison_next_grad: false,
+            vp_norm,
+            return_norm,
             device,
         };
         learner.apply_schedules();
@@ -222,12 +297,36 @@ impl Learner {
         self.updates
     }
 
-    /// Sets every learning rate for the current update count (call after
-    /// restoring a checkpoint).
+    /// Whether training may go on: an error once `guard.max_consecutive_skips`
+    /// optimiser steps in a row were skipped, or when a weight is non-finite.
+    /// Callers check it after every update, before publishing.
+    pub fn health(&self) -> Result<(), LearnerError> {
+        let limit = self.cfg.guard.max_consecutive_skips;
+        if self.skipped_in_row >= limit {
+            return Err(LearnerError::NonFinite {
+                count: self.skipped_in_row,
+                limit,
+            });
+        }
+        if let Some(name) = first_nonfinite(&self.agent.vs) {
+            return Err(LearnerError::NonFiniteWeights(name));
+        }
+        Ok(())
+    }
+
+    /// Optimiser steps skipped so far (all reasons).
+    pub fn skipped_total(&self) -> u64 {
+        self.skipped.values().sum()
+    }
+
+    /// Sets every learning rate for the frames consumed (the linear anneal:
+    /// tasks end early once episodes succeed, so counting updates would
+    /// reach 0 before the budget, bimrl-spec.md D18) and the updates done
+    /// (the Hebbian StepLR). Call after restoring a checkpoint.
     pub fn apply_schedules(&mut self) {
         let o = &self.cfg.optim;
         let frac = if o.anneal_lr {
-            linear_anneal(self.updates, self.cfg.total_updates())
+            linear_anneal(self.frames, self.cfg.run.total_frames)
         } else {
             1.0
         };
@@ -326,13 +425,14 @@ impl Learner {
     // Tensor sums stay out of place: `+=` would modify graph tensors in place.
     #[allow(clippy::assign_op_pattern)]
     fn shaped_rewards(
-        &self,
+        &mut self,
         tasks: &[&TaskTrajectory],
         batch: &TaskBatch,
         out: &SequenceOutput,
         stats: &mut UpdateStats,
     ) -> Vec<Vec<f32>> {
-        let r = &self.cfg.reward;
+        let r = self.cfg.reward.clone();
+        let r = &r;
         let rows = batch.t_len * batch.b;
         let mut bonus = Tensor::zeros([rows], (Kind::Float, self.device));
         match self.agent.config().exploration {
@@ -364,8 +464,9 @@ impl Learner {
                 if let (Some(rnd), Some(hyper)) = (&self.rnd, hyper_state(out, &batch.next_obs)) {
                     bonus = rnd.novelty(&hyper) * w_rnd;
                 }
-                if let Some((e_s, _, _)) = self.prediction_errors(out, batch) {
-                    bonus = bonus + e_s * w_vae;
+                if let Some((e_s, _, e_r)) = self.prediction_errors(out, batch) {
+                    let vae = e_s * r.hyperx_vae_state_coef + e_r * r.hyperx_vae_reward_coef;
+                    bonus = bonus + vae * w_vae;
                 }
             }
             _ => {}
@@ -376,15 +477,64 @@ impl Learner {
             masked_mean(&bonus, &valid).double_value(&[]),
         );
         let bonus = tensor_to_per_task(&bonus.reshape([batch.t_len, batch.b]), &batch.lengths);
-        tasks
+        let extrinsic: Vec<Vec<f32>> = tasks
             .iter()
-            .zip(bonus)
-            .map(|(task, b)| {
-                task.rewards
+            .map(|t| {
+                t.rewards
                     .iter()
-                    .zip(b)
-                    .map(|(&x, b)| x * r.extrinsic_scale as f32 + b)
+                    .map(|&x| x * r.extrinsic_scale as f32)
                     .collect()
+            })
+            .collect();
+        let extrinsic = if r.normalize_for_policy {
+            self.normalize_policy_rewards(extrinsic)
+        } else {
+            extrinsic
+        };
+        let shaped: Vec<Vec<f32>> = extrinsic
+            .iter()
+            .zip(&bonus)
+            .map(|(e, b)| e.iter().zip(b).map(|(e, b)| e + b).collect())
+            .collect();
+        let total_bonus: f64 = bonus.iter().flatten().map(|&b| f64::from(b).abs()).sum();
+        let total: f64 = shaped.iter().flatten().map(|&x| f64::from(x).abs()).sum();
+        stats.insert(
+            "reward/bonus_share",
+            if total > 0.0 {
+                total_bonus / total
+            } else {
+                f64::NAN
+            },
+        );
+        shaped
+    }
+
+    /// VariBAD's `VecNormalize` of the policy's rewards: the discounted
+    /// return of each task's rewards (reset at the task start) is folded into
+    /// the running variance, then every reward is divided by its deviation
+    /// and clipped to ±10 (no mean shift).
+    fn normalize_policy_rewards(&mut self, rewards: Vec<Vec<f32>>) -> Vec<Vec<f32>> {
+        let gamma = self.cfg.ppo.gamma as f32;
+        let returns: Vec<f32> = rewards
+            .iter()
+            .flat_map(|task| {
+                task.iter().scan(0f32, move |ret, &r| {
+                    *ret = *ret * gamma + r;
+                    Some(*ret)
+                })
+            })
+            .collect();
+        if returns.is_empty() {
+            return rewards;
+        }
+        self.return_norm
+            .update(&Tensor::from_slice(&returns).reshape([-1, 1]));
+        rewards
+            .into_iter()
+            .map(|task| {
+                let t = Tensor::from_slice(&task).reshape([-1, 1]);
+                Vec::<f32>::try_from(self.return_norm.scale(&t).reshape([-1]))
+                    .expect("normalised rewards")
             })
             .collect()
     }
@@ -402,7 +552,7 @@ impl Learner {
         let (gamma, lambda) = (self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda);
         let mut advantages = Vec::with_capacity(tasks.len());
         let mut returns = Vec::with_capacity(tasks.len());
-        let mut vp_targets = Vec::with_capacity(tasks.len());
+        let mut vp_targets: Vec<Vec<f32>> = Vec::with_capacity(tasks.len());
         for (r, v) in shaped.iter().zip(&values0) {
             let (adv, ret) = gae(r, v, gamma, lambda);
             vp_targets.push(match self.cfg.value_prediction.target {
@@ -417,6 +567,22 @@ impl Learner {
             shaped.iter().flatten().map(|&x| f64::from(x)).sum::<f64>()
                 / batch.frames().max(1) as f64,
         );
+        if self.cfg.value_prediction.normalize_targets {
+            // Statistics move with this batch first, then it is normalised
+            // with them (as the running norms of the memory).
+            let all: Vec<f32> = vp_targets.iter().flatten().copied().collect();
+            self.vp_norm
+                .update(&Tensor::from_slice(&all).reshape([-1, 1]));
+            vp_targets = vp_targets
+                .into_iter()
+                .map(|v| {
+                    let t = Tensor::from_slice(&v).reshape([-1, 1]);
+                    Vec::<f32>::try_from(self.vp_norm.forward(&t).reshape([-1]))
+                        .expect("normalised targets")
+                })
+                .collect();
+        }
+        self.diagnostics(tasks, &batch, &out0, &mut stats);
 
         let n_tasks = tasks.len();
         let minibatches = self.cfg.ppo.minibatches.min(n_tasks).max(1);
@@ -452,9 +618,21 @@ impl Learner {
                 count += 1.0;
             }
         }
-        for (k, v) in sums {
+        for (k, v) in &sums {
             stats.insert(k, v / count);
         }
+        for i in 0..LAG_BUCKETS.len() {
+            let steps = sums.get(LAG_STEPS[i]).copied().unwrap_or(0.0);
+            let clipped = sums.get(LAG_CLIPPED[i]).copied().unwrap_or(0.0);
+            stats.remove(LAG_STEPS[i]);
+            stats.remove(LAG_CLIPPED[i]);
+            if steps > 0.0 {
+                stats.insert(CLIPFRAC_BY_LAG[i], clipped / steps);
+            }
+        }
+        stats.insert("optim/lr_policy", self.opt.lr(GROUP_POLICY));
+        stats.insert("optim/lr_model", self.opt.lr(GROUP_MODEL));
+        stats.insert("guard/skipped_total", self.skipped_total() as f64);
         // Running statistics move only here, between updates (the model's
         // invariant: acting and recomputing never change them).
         self.update_normalizers(&batch, &out0);
@@ -525,8 +703,40 @@ impl Learner {
             &policy_mask,
         );
         let p = &self.cfg.ppo;
+        // Every weighted term of the total, named, so a term that swamps the
+        // others shows in its share and a non-finite one can be named.
+        let mut terms: Vec<(&'static str, Tensor)> = vec![
+            ("policy", pl.pg_loss.shallow_clone()),
+            ("value", &vl * p.value_coef),
+            ("entropy", -&entropy * p.entropy_coef),
+        ];
         let mut loss = &pl.pg_loss + &vl * p.value_coef - &entropy * p.entropy_coef;
         let mut stats = BTreeMap::new();
+        // Clip fraction by the policy lag of each task (current tasks only).
+        let lag_of = |i: usize| {
+            (self.updates.saturating_sub(tasks[i].policy_version) as usize)
+                .min(LAG_BUCKETS.len() - 1)
+        };
+        let clipped = tch::no_grad(|| {
+            let ratio = (&logp - &batch.behaviour_log_probs).exp();
+            let c = (ratio - 1.0)
+                .abs()
+                .gt(self.cfg.ppo.clip)
+                .to_kind(Kind::Float)
+                * &policy_mask;
+            (
+                Vec::<f32>::try_from(c.sum_dim_intlist(0, false, Kind::Float)).unwrap_or_default(),
+                Vec::<f32>::try_from(policy_mask.sum_dim_intlist(0, false, Kind::Float))
+                    .unwrap_or_default(),
+            )
+        });
+        for (j, &i) in chosen.iter().enumerate() {
+            let bucket = lag_of(i);
+            if let (Some(c), Some(n)) = (clipped.0.get(j), clipped.1.get(j)) {
+                *stats.entry(LAG_CLIPPED[bucket]).or_insert(0.0) += f64::from(*c);
+                *stats.entry(LAG_STEPS[bucket]).or_insert(0.0) += f64::from(*n);
+            }
+        }
         stats.insert("losses/policy", pl.pg_loss.double_value(&[]));
         stats.insert("losses/value", vl.double_value(&[]));
         stats.insert("losses/entropy", entropy.double_value(&[]));
@@ -564,16 +774,17 @@ impl Learner {
                         actions: &batch.actions.reshape([rows]),
                         rewards: &batch.rewards.reshape([rows]),
                     };
-                    let terms = reconstruction(dec, &data, &pairs, e.horizon_discount);
+                    let rec = reconstruction(dec, &data, &pairs, e.horizon_discount);
                     let kl = kl_term(mu, lv, &batch.valid, e.kl_to_prior);
-                    let elbo = &terms.state * e.state_coef
-                        + &terms.reward * e.reward_coef
-                        + &terms.action * e.action_coef
+                    let elbo = &rec.state * e.state_coef
+                        + &rec.reward * e.reward_coef
+                        + &rec.action * e.action_coef
                         + &kl * e.kl_weight;
-                    stats.insert("losses/elbo_state", terms.state.double_value(&[]));
-                    stats.insert("losses/elbo_reward", terms.reward.double_value(&[]));
-                    stats.insert("losses/elbo_action", terms.action.double_value(&[]));
+                    stats.insert("losses/elbo_state", rec.state.double_value(&[]));
+                    stats.insert("losses/elbo_reward", rec.reward.double_value(&[]));
+                    stats.insert("losses/elbo_action", rec.action.double_value(&[]));
                     stats.insert("losses/elbo_kl", kl.double_value(&[]));
+                    terms.push(("elbo", &elbo * e.coef));
                     loss = loss + elbo * e.coef;
                 }
             }
@@ -582,7 +793,7 @@ impl Learner {
         if let (Some(dec), Some(o2)) = (&self.decoders, &out.value_predictor_out) {
             let v = &self.cfg.value_prediction;
             if v.coef > 0.0 {
-                let h = 1 + dec.n_step() as usize;
+                let h = 1 + dec.value_n_step() as usize;
                 let mut rng_a = SplitMix64::for_seed(self.rng.next_u64());
                 let mut rng_b = rng_a.clone();
                 let pairs = sample_pairs(
@@ -619,6 +830,7 @@ impl Learner {
                         &targets,
                     ) {
                         stats.insert("losses/value_prediction", vp.double_value(&[]));
+                        terms.push(("value_prediction", &vp * v.coef));
                         loss = loss + vp * v.coef;
                     }
                 }
@@ -642,6 +854,7 @@ impl Learner {
                     let episode = episode_ids(&batch, self.device);
                     let rl = retrieval_loss(mem, events, &episode, &policy_mask, &times);
                     stats.insert("losses/memory_retrieval", rl.double_value(&[]));
+                    terms.push(("memory_retrieval", &rl * ml.retrieval_coef));
                     loss = loss + rl * ml.retrieval_coef;
                 }
             }
@@ -655,6 +868,7 @@ impl Learner {
             {
                 let l2 = hebbian_l2(&mem.hebb_a, &mem.hebb_b, ml.hebb_l2);
                 stats.insert("losses/hebb_l2", l2.double_value(&[]));
+                terms.push(("hebb_l2", l2.shallow_clone()));
                 loss = loss + l2;
             }
         }
@@ -668,20 +882,136 @@ impl Learner {
             if let Some(x) = input {
                 let rl = rnd.loss(&x.index_select(0, &valid_rows));
                 stats.insert("losses/rnd", rl.double_value(&[]));
+                terms.push(("rnd", rl.shallow_clone()));
                 loss = loss + rl;
             }
         }
-        stats.insert("losses/total", loss.double_value(&[]));
+        let total = loss.double_value(&[]);
+        stats.insert("losses/total", total);
+        let values: Vec<(&'static str, f64)> = terms
+            .iter()
+            .map(|(n, t)| (*n, t.double_value(&[])))
+            .collect();
+        let abs_sum: f64 = values.iter().map(|(_, v)| v.abs()).sum();
+        if abs_sum.is_finite() && abs_sum > 0.0 {
+            for (name, v) in &values {
+                stats.insert(share_key(name), v.abs() / abs_sum);
+            }
+        }
         self.opt.zero_grad();
         self.opt_heads.zero_grad();
+        if !total.is_finite() {
+            let bad: Vec<&str> = values
+                .iter()
+                .filter(|(_, v)| !v.is_finite())
+                .map(|(n, _)| *n)
+                .collect();
+            tracing::warn!(terms = ?bad, update = self.updates, "non-finite loss: optimiser step skipped");
+            self.skip_step("loss");
+            return stats;
+        }
         loss.backward();
+        if std::mem::take(&mut self.poison_next_grad) {
+            self.opt.poison_first_grad();
+        }
         let max = self.cfg.ppo.max_grad_norm;
         // Per module: the encoder's ELBO gradients must not shrink PPO's.
-        stats.insert("losses/grad_norm", self.opt.clip_grad_norm_per_module(max));
-        self.opt_heads.clip_grad_norm_per_module(max);
+        let norm = self.opt.clip_grad_norm_per_module(max);
+        let heads_norm = self.opt_heads.clip_grad_norm_per_module(max);
+        if !(norm.is_finite() && heads_norm.is_finite()) {
+            let param = self
+                .opt
+                .first_nonfinite_grad()
+                .or_else(|| self.opt_heads.first_nonfinite_grad())
+                .unwrap_or("?")
+                .to_owned();
+            tracing::warn!(%param, update = self.updates, "non-finite gradient: optimiser step skipped");
+            self.opt.zero_grad();
+            self.opt_heads.zero_grad();
+            self.skip_step("gradient");
+            return stats;
+        }
+        stats.insert("losses/grad_norm", norm);
         self.opt.step();
         self.opt_heads.step();
+        self.skipped_in_row = 0;
         stats
+    }
+
+    fn skip_step(&mut self, reason: &'static str) {
+        *self.skipped.entry(reason).or_insert(0) += 1;
+        self.skipped_in_row += 1;
+    }
+
+    /// The diagnostics the paper's claims need, from the current-weights
+    /// pass: max |W| and ‖W‖ after consolidation, the combining attention on
+    /// the Hebbian token (episodes 2+, where it holds something), the
+    /// belief's KL to each task's final posterior by episode, and the policy
+    /// lag of the batch.
+    fn diagnostics(
+        &self,
+        tasks: &[TaskTrajectory],
+        batch: &TaskBatch,
+        out: &SequenceOutput,
+        stats: &mut UpdateStats,
+    ) {
+        tch::no_grad(|| {
+            if let Some(c) = &out.hebbian_consolidations {
+                let gate = c.select(1, 2);
+                if gate.sum(Kind::Float).double_value(&[]) > 0.0 {
+                    let max_abs = (c.select(1, 0) * &gate).max().double_value(&[]);
+                    let norm = masked_mean(&c.select(1, 1), &gate).double_value(&[]);
+                    stats.insert("memory/hebb_w_max_abs", max_abs);
+                    stats.insert("memory/hebb_w_norm", norm);
+                }
+            }
+            let episode = episode_ids(batch, self.device);
+            if let Some(att) = &out.hebbian_attention {
+                let later = &batch.valid * episode.ge(1).to_kind(Kind::Float);
+                if later.sum(Kind::Float).double_value(&[]) > 0.0 {
+                    stats.insert(
+                        "memory/hebb_attention",
+                        masked_mean(att, &later).double_value(&[]),
+                    );
+                }
+            }
+            if let (Some(mu), Some(lv)) = (&out.latent_mean, &out.latent_logvar) {
+                // The final posterior of each task: its last real step.
+                let last: Vec<i64> = batch.lengths.iter().map(|&l| l.max(1) as i64 - 1).collect();
+                let idx = Tensor::from_slice(&last)
+                    .to_device(self.device)
+                    .reshape([1, -1, 1])
+                    .expand([1, batch.b, mu.size()[2]], false);
+                let mu_f = mu.gather(0, &idx, false);
+                let lv_f = lv.gather(0, &idx, false);
+                let kl = ((&lv_f - lv) + (lv.exp() + (mu - &mu_f).square()) / lv_f.exp() - 1.0)
+                    .sum_dim_intlist(2, false, Kind::Float)
+                    * 0.5;
+                for (k, key) in BELIEF_KL.iter().enumerate() {
+                    let in_episode = if k + 1 == BELIEF_KL.len() {
+                        episode.ge(k as i64)
+                    } else {
+                        episode.eq(k as i64)
+                    };
+                    let mask = &batch.valid * in_episode.to_kind(Kind::Float);
+                    if mask.sum(Kind::Float).double_value(&[]) > 0.0 {
+                        stats.insert(key, masked_mean(&kl, &mask).double_value(&[]));
+                    }
+                }
+            }
+        });
+        let lags: Vec<u64> = tasks
+            .iter()
+            .map(|t| self.updates.saturating_sub(t.policy_version))
+            .collect();
+        if let (Some(min), Some(max)) = (lags.iter().min(), lags.iter().max()) {
+            stats.insert("lag/min", *min as f64);
+            stats.insert("lag/max", *max as f64);
+            stats.insert(
+                "lag/mean",
+                lags.iter().sum::<u64>() as f64 / lags.len() as f64,
+            );
+        }
     }
 
     fn update_normalizers(&mut self, batch: &TaskBatch, out: &SequenceOutput) {
@@ -698,7 +1028,45 @@ impl Learner {
         if let (Some(norm), Some(o3)) = (policy.controller_norm.as_mut(), &out.controller_out) {
             norm.update(&pick(o3));
         }
+        if let (Some(mem), Some(o3), Some(mu), Some(lv)) = (
+            self.agent.model.memory.as_mut(),
+            &out.controller_out,
+            &out.latent_mean,
+            &out.latent_logvar,
+        ) {
+            if mem.hebbian() {
+                let belief = Tensor::cat(&[mu, lv], 2);
+                let (keys, values) = tch::no_grad(|| {
+                    mem.hebbian_keys_values(&pick(&batch.obs), &pick(&belief), &pick(o3))
+                });
+                mem.update_hebbian_norms(&keys, &values);
+            }
+        }
     }
+}
+
+/// The stats key of a loss term's share of the total.
+fn share_key(term: &str) -> &'static str {
+    match term {
+        "policy" => "share/policy",
+        "value" => "share/value",
+        "entropy" => "share/entropy",
+        "elbo" => "share/elbo",
+        "value_prediction" => "share/value_prediction",
+        "memory_retrieval" => "share/memory_retrieval",
+        "hebb_l2" => "share/hebb_l2",
+        "rnd" => "share/rnd",
+        _ => "share/other",
+    }
+}
+
+/// The first variable of `vs` (by name) holding a NaN or an infinity.
+pub fn first_nonfinite(vs: &nn::VarStore) -> Option<String> {
+    let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    vars.into_iter()
+        .find(|(_, t)| !bool::try_from(t.isfinite().all()).unwrap_or(false))
+        .map(|(name, _)| name)
 }
 
 /// The decoder latent z ‖ o1 (or z alone) flattened to `[T·B, d]`.
@@ -764,9 +1132,11 @@ mod tests {
             Device::Cpu,
         );
         let mut tasks = Vec::new();
-        sampler.run_round(&learner.agent.model, learner.version(), n, |t| {
-            tasks.push(t)
-        });
+        sampler
+            .run_round(&learner.agent.model, learner.version(), n, |t| {
+                tasks.push(t)
+            })
+            .expect("round");
         tasks
     }
 
@@ -848,6 +1218,174 @@ mod tests {
             losses[0],
             losses[59]
         );
+    }
+
+    fn collect_episodes(learner: &Learner, n: usize, episodes: usize) -> Vec<TaskTrajectory> {
+        let spec = lookup(&learner.cfg.run.env_id).expect("env");
+        let mut sampler = Sampler::new(
+            &learner.agent.model,
+            spec,
+            episodes,
+            n,
+            SeedStream::training(learner.updates * n as u64, 1),
+            Device::Cpu,
+        );
+        let mut tasks = Vec::new();
+        sampler
+            .run_round(&learner.agent.model, learner.version(), n, |t| {
+                tasks.push(t)
+            })
+            .expect("round");
+        tasks
+    }
+
+    #[test]
+    fn learning_rates_anneal_by_frames_not_by_updates() {
+        // Tasks of 2 episodes against an H+ of 4: half as long as the
+        // horizon, as when agents succeed early. Counting updates would
+        // have reached lr 0 by half the budget.
+        let mut learner =
+            Learner::new(tiny("rl2", "MiniGrid-MultiRoom-N2-S4-v0"), Device::Cpu).expect("learner");
+        let total = learner.cfg.run.total_frames;
+        let lr0 = learner.cfg.optim.lr_policy;
+        let mut per_update = 0;
+        while learner.frames < total / 2 {
+            let tasks = collect_episodes(&learner, 3, 2);
+            per_update = tasks.iter().map(|t| t.len() as u64).sum::<u64>();
+            assert!(per_update as usize <= 3 * learner.cfg.horizon() / 2);
+            learner.update(&tasks);
+        }
+        let lr = learner.opt.lr(GROUP_POLICY);
+        let want = lr0 * (1.0 - learner.frames as f64 / total as f64);
+        assert!((lr - want).abs() < 1e-12, "lr {lr} vs {want}");
+        let slack = per_update as f64 / total as f64;
+        assert!(
+            (lr / lr0 - 0.5).abs() <= slack + 1e-9,
+            "lr {lr} at {} of {total} frames",
+            learner.frames
+        );
+        assert!((learner.opt.lr(GROUP_MODEL) / learner.cfg.optim.lr_model - lr / lr0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_nan_gradient_is_skipped_and_counted_and_leaves_the_weights_alone() {
+        let mut learner =
+            Learner::new(tiny("bimrl", "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
+        let tasks = collect(&learner, 3);
+        let trainable = |l: &Learner| -> Vec<(String, Tensor)> {
+            let mut v: Vec<(String, Tensor)> = l
+                .agent
+                .vs
+                .variables()
+                .into_iter()
+                .filter(|(_, t)| t.requires_grad())
+                .map(|(n, t)| (n, t.detach().copy()))
+                .collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let before = trainable(&learner);
+        learner.poison_next_grad = true;
+        let stats = learner.update(&tasks);
+        assert_eq!(learner.skipped.get("gradient").copied(), Some(1));
+        assert_eq!(learner.skipped_total(), 1);
+        assert_eq!(stats.get("guard/skipped_total").copied(), Some(1.0));
+        for ((name, a), (_, b)) in before.iter().zip(trainable(&learner)) {
+            assert!(a.equal(&b), "{name} changed by a skipped step");
+        }
+        assert!(learner.health().is_ok(), "one skip is below the limit");
+        // A clean update steps again and resets the run of skips.
+        learner.update(&collect(&learner, 3));
+        assert_eq!(learner.skipped_in_row, 0);
+        assert_eq!(learner.skipped_total(), 1);
+        // Limit reached: the learner refuses to go on, naming the cause.
+        learner.skipped_in_row = learner.cfg.guard.max_consecutive_skips;
+        let err = learner.health().unwrap_err().to_string();
+        assert!(
+            err.contains("non-finite") && err.contains("max_consecutive_skips"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn varibad_divides_policy_rewards_by_the_return_deviation() {
+        let mut learner =
+            Learner::new(tiny("varibad", "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
+        assert!(learner.cfg.reward.normalize_for_policy);
+        let gamma = learner.cfg.ppo.gamma;
+        let rewards = vec![vec![0.0f32, 0.0, 0.9, 0.0], vec![0.5, 0.0, 0.0]];
+        let mut returns = Vec::new();
+        for task in &rewards {
+            let mut ret = 0.0;
+            for &r in task {
+                ret = ret * gamma + f64::from(r);
+                returns.push(ret);
+            }
+        }
+        let mean = returns.iter().sum::<f64>() / returns.len() as f64;
+        let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / returns.len() as f64;
+        let got = learner.normalize_policy_rewards(rewards.clone());
+        for (g, r) in got.iter().flatten().zip(rewards.iter().flatten()) {
+            let want = (f64::from(*r) / var.sqrt()).clamp(-10.0, 10.0);
+            assert!(
+                (f64::from(*g) - want).abs() < 1e-3 * want.abs().max(1.0),
+                "{g} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn hyperx_bonus_includes_the_reward_decoder_error() {
+        let bonus_with = |reward_coef: f64| {
+            let text = "[reward]\nhyperx_rnd_weight = 0.0\nhyperx_vae_state_coef = 0.0\n";
+            let mut cfg = TrainConfig::resolve(
+                "hyperx",
+                Some(&format!(
+                    "{text}hyperx_vae_reward_coef = {reward_coef:?}\n[run]\nenv_id = \"MiniGrid-Empty-5x5-v0\"\n\
+                     [sampler]\nnum_envs = 2\ntasks_per_update = 2\n[ppo]\nminibatches = 1\nepochs = 1\n"
+                )),
+            )
+            .expect("config");
+            cfg.run.total_frames = 1_000_000;
+            let mut learner = Learner::new(cfg, Device::Cpu).expect("learner");
+            let tasks = collect(&learner, 2);
+            learner.update(&tasks)["reward/bonus_mean"]
+        };
+        assert_eq!(bonus_with(0.0), 0.0);
+        assert!(
+            bonus_with(1.0) > 0.0,
+            "the reward error must add to the bonus"
+        );
+    }
+
+    #[test]
+    fn losses_stay_bounded_over_many_updates() {
+        // The retrieval loss is scale-free and the value-prediction targets
+        // normalised: neither can swamp the total as returns and controller
+        // outputs grow.
+        let mut learner = Learner::new(tiny("bimrl", "MiniGrid-MultiRoom-N2-S4-v0"), Device::Cpu)
+            .expect("learner");
+        for u in 0..30 {
+            let tasks = collect(&learner, 3);
+            let stats = learner.update(&tasks);
+            for (k, v) in &stats {
+                assert!(v.is_finite(), "update {u}: {k} = {v}");
+            }
+            let retrieval = stats["losses/memory_retrieval"];
+            assert!(retrieval < 5.0, "update {u}: retrieval loss {retrieval}");
+            let vp = stats["losses/value_prediction"];
+            assert!(vp < 50.0, "update {u}: value-prediction loss {vp}");
+            let shares: f64 = stats
+                .iter()
+                .filter(|(k, _)| k.starts_with("share/"))
+                .map(|(_, v)| v)
+                .sum();
+            assert!(
+                (shares - 1.0).abs() < 1e-6,
+                "update {u}: shares sum to {shares}"
+            );
+        }
+        assert_eq!(learner.skipped_total(), 0);
     }
 
     #[test]

@@ -57,7 +57,9 @@ fn trained(cfg: &TrainConfig) -> Learner {
         Device::Cpu,
     );
     let mut tasks = Vec::new();
-    sampler.run_round(&learner.agent.model, 0, 2, |t| tasks.push(t));
+    sampler
+        .run_round(&learner.agent.model, 0, 2, |t| tasks.push(t))
+        .expect("round");
     learner.update(&tasks);
     learner
 }

@@ -387,7 +387,9 @@ fn real_task(version: u64) -> TaskTrajectory {
         tch::Device::Cpu,
     );
     let mut tasks = Vec::new();
-    sampler.run_round(&agent.model, version, 1, |t| tasks.push(t));
+    sampler
+        .run_round(&agent.model, version, 1, |t| tasks.push(t))
+        .expect("round");
     tasks.pop().expect("one task")
 }
 

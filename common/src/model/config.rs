@@ -139,8 +139,13 @@ pub struct DecoderConfig {
     pub action_embed: i64,
     /// Width of the two hidden layers of each decoder MLP.
     pub hidden: i64,
-    /// Extra steps predicted ahead (0 = VariBAD's one-step factorisation).
+    /// Extra steps the ELBO decoders predict ahead (0 = VariBAD's one-step
+    /// factorisation).
     pub n_step: i64,
+    /// Extra steps the level-2 value decoder predicts ahead (the authors'
+    /// `n_prediction = 2`; independent of `n_step`, so the no-n-step ablation
+    /// changes only the ELBO: bimrl-spec.md D19).
+    pub value_n_step: i64,
     /// GRU size of the n-step extension.
     pub n_step_hidden: i64,
     /// State decoder on.
@@ -195,9 +200,10 @@ pub enum ConfigError {
 }
 
 /// The preset names.
-pub const PRESETS: [&str; 8] = [
+pub const PRESETS: [&str; 9] = [
     "bimrl",
     "bimrl-no-memory",
+    "bimrl-no-hebbian",
     "bimrl-no-value-pred",
     "bimrl-no-nstep",
     "varibad",
@@ -260,6 +266,7 @@ impl ModelConfig {
                 action_embed: 8,
                 hidden: 32,
                 n_step: 2,
+                value_n_step: 2,
                 n_step_hidden: 16,
                 state: true,
                 reward: true,
@@ -278,6 +285,11 @@ impl ModelConfig {
                 cfg.memory = None;
                 cfg.exploration = ExplorationBonus::None;
             }
+            "bimrl-no-hebbian" => {
+                if let Some(m) = cfg.memory.as_mut() {
+                    m.hebbian = false;
+                }
+            }
             "bimrl-no-value-pred" => {
                 if let Some(b) = cfg.brim.as_mut() {
                     b.value_predictor = false;
@@ -289,7 +301,8 @@ impl ModelConfig {
                 }
             }
             "varibad" | "varibad-bebold" | "hyperx" => {
-                cfg.encoder.hidden = 128;
+                // VariBAD's gridworld GRU; the BeBold config uses 200.
+                cfg.encoder.hidden = if name == "varibad-bebold" { 200 } else { 128 };
                 cfg.brim = None;
                 cfg.memory = None;
                 if let Some(d) = cfg.decoders.as_mut() {
@@ -463,12 +476,17 @@ impl ModelConfig {
             pos("decoders.action_embed", d.action_embed)?;
             pos("decoders.hidden", d.hidden)?;
             pos("decoders.n_step_hidden", d.n_step_hidden)?;
-            if d.n_step < 0 {
-                return Err(ConfigError::Invalid {
-                    field: "decoders.n_step",
-                    value: d.n_step.to_string(),
-                    why: "must be 0 (one-step) or more",
-                });
+            for (field, v) in [
+                ("decoders.n_step", d.n_step),
+                ("decoders.value_n_step", d.value_n_step),
+            ] {
+                if v < 0 {
+                    return Err(ConfigError::Invalid {
+                        field,
+                        value: v.to_string(),
+                        why: "must be 0 (one-step) or more",
+                    });
+                }
             }
         }
         if self.exploration == ExplorationBonus::MemoryCuriosity && self.memory.is_none() {

@@ -32,13 +32,21 @@ struct NStep {
 }
 
 impl Body {
-    fn new(path: nn::Path, inputs: i64, cfg: &DecoderConfig, step_inputs: i64, out: i64) -> Body {
+    /// `extra` horizons beyond the one-step head.
+    fn new(
+        path: nn::Path,
+        inputs: i64,
+        cfg: &DecoderConfig,
+        extra: i64,
+        step_inputs: i64,
+        out: i64,
+    ) -> Body {
         let hid = cfg.hidden;
-        let n_step = (cfg.n_step > 0).then(|| NStep {
+        let n_step = (extra > 0).then(|| NStep {
             init1: linear(&path / "nstep_init1", hid, hid, 1.0),
             init2: linear(&path / "nstep_init2", hid, cfg.n_step_hidden, 1.0),
             gru: GruCell::new(&path / "nstep_gru", step_inputs, cfg.n_step_hidden),
-            heads: (0..cfg.n_step)
+            heads: (0..extra)
                 .map(|i| {
                     linear(
                         &path / format!("nstep_head{i}"),
@@ -93,13 +101,20 @@ impl Decoders {
     pub fn new(path: nn::Path, cfg: &ModelConfig) -> Option<Decoders> {
         let d = cfg.decoders.as_ref()?;
         let latent = Self::latent_size(cfg);
-        let (se, ae) = (d.state_embed, d.action_embed);
+        let (se, ae, n) = (d.state_embed, d.action_embed, d.n_step);
         let value = cfg.brim.as_ref().filter(|b| b.value_predictor).map(|b| {
             let p = &path / "value";
             (
                 linear(&p / "state_embed", OBS_DIM, se, 1.0),
                 linear(&p / "action_embed", 1, ae, 1.0),
-                Body::new(&p / "body", b.value_predictor_out + se + ae, d, ae, 1),
+                Body::new(
+                    &p / "body",
+                    b.value_predictor_out + se + ae,
+                    d,
+                    d.value_n_step,
+                    ae,
+                    1,
+                ),
             )
         });
         Some(Decoders {
@@ -107,13 +122,13 @@ impl Decoders {
             action_embed: linear(&path / "action_embed", 1, ae, 1.0),
             state: d
                 .state
-                .then(|| Body::new(&path / "state", latent + se + ae, d, ae, OBS_DIM)),
+                .then(|| Body::new(&path / "state", latent + se + ae, d, n, ae, OBS_DIM)),
             reward: d
                 .reward
-                .then(|| Body::new(&path / "reward", latent + se + ae, d, se + ae, 1)),
+                .then(|| Body::new(&path / "reward", latent + se + ae, d, n, se + ae, 1)),
             action: d
                 .action
-                .then(|| Body::new(&path / "action", latent + 2 * se, d, se, NUM_ACTIONS)),
+                .then(|| Body::new(&path / "action", latent + 2 * se, d, n, se, NUM_ACTIONS)),
             value,
             n_step: d.n_step,
         })
@@ -129,9 +144,16 @@ impl Decoders {
                 .map_or(0, |b| b.world_model_out)
     }
 
-    /// Extra horizons predicted (0 = one-step).
+    /// Extra horizons the ELBO decoders predict (0 = one-step).
     pub fn n_step(&self) -> i64 {
         self.n_step
+    }
+
+    /// Extra horizons the value decoder predicts (0 without one).
+    pub fn value_n_step(&self) -> i64 {
+        self.value
+            .as_ref()
+            .map_or(0, |(_, _, body)| body.horizons() as i64 - 1)
     }
 
     fn emb_s(&self, s: &Tensor) -> Tensor {
@@ -233,5 +255,36 @@ impl Decoders {
             .map(|i| emb_a(&actions.select(1, i)))
             .collect();
         Some(body.forward(&x, &steps).squeeze_dim(2))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ModelConfig;
+    use tch::Device;
+
+    #[test]
+    fn the_no_nstep_ablation_keeps_the_value_decoders_horizon() {
+        for (preset, elbo, value) in [("bimrl", 2, 2), ("bimrl-no-nstep", 0, 2)] {
+            let cfg = ModelConfig::preset(preset, 20).expect(preset);
+            let vs = nn::VarStore::new(Device::Cpu);
+            let dec = Decoders::new(vs.root(), &cfg).expect("decoders");
+            assert_eq!(
+                (dec.n_step(), dec.value_n_step()),
+                (elbo, value),
+                "{preset}"
+            );
+            let p = 5;
+            let o2 = Tensor::zeros([p, 16], (Kind::Float, Device::Cpu));
+            let s = Tensor::zeros([p, OBS_DIM], (Kind::Float, Device::Cpu));
+            let a = Tensor::zeros([p, 1 + value], (Kind::Int64, Device::Cpu));
+            let pred = dec.predict_values(&o2, &s, &a).expect("value decoder");
+            assert_eq!(pred.size(), [p, 1 + value], "{preset}");
+            let states = dec
+                .predict_states(&Tensor::zeros([p, 16], (Kind::Float, Device::Cpu)), &s, &a)
+                .expect("state decoder");
+            assert_eq!(states.size()[1], 1 + elbo, "{preset}");
+        }
     }
 }

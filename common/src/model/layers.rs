@@ -405,6 +405,17 @@ impl RunningNorm {
         ((x - &self.mean) / (&self.var + 1e-8).sqrt()).clamp(-10.0, 10.0)
     }
 
+    /// `x / sqrt(var + 1e-8)`, clipped to ±10: a scale without a shift
+    /// (VariBAD's reward normalisation by the return's deviation).
+    pub fn scale(&self, x: &Tensor) -> Tensor {
+        (x / (&self.var + 1e-8).sqrt()).clamp(-10.0, 10.0)
+    }
+
+    /// The inverse map without the clip: `x·sqrt(var + 1e-8) + mean`.
+    pub fn denormalize(&self, x: &Tensor) -> Tensor {
+        x * (&self.var + 1e-8).sqrt() + &self.mean
+    }
+
     /// Folds a batch `[N, size]` into the statistics (parallel-variance update).
     pub fn update(&mut self, batch: &Tensor) {
         tch::no_grad(|| {
@@ -412,7 +423,8 @@ impl RunningNorm {
                 .to_kind(Kind::Float)
                 .reshape([-1, self.mean.size()[0]]);
             let n = batch.size()[0] as f64;
-            if n == 0.0 {
+            // A non-finite batch would poison the statistics for good.
+            if n == 0.0 || !bool::try_from(batch.isfinite().all()).unwrap_or(false) {
                 return;
             }
             let b_mean = batch.mean_dim(0, false, Kind::Float);

@@ -12,7 +12,7 @@ use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
 
 use super::config::{MemoryConfig, ModelConfig, OBS_DIM};
-use super::layers::{linear, linear_no_bias, LinearStack};
+use super::layers::{linear, linear_no_bias, LinearStack, RunningNorm};
 
 /// Per-env memory state. Slot `i` of an env holds what it wrote at step `i`
 /// of the current episode; `len` counts the filled slots.
@@ -112,9 +112,10 @@ pub struct MemoryQueries {
     pub epi_key: Tensor,
     /// `[N, heads, K]` episodic read queries.
     pub epi_query: Tensor,
-    /// `[N, K]` Hebbian write key (after ReLU).
+    /// `[N, K]` Hebbian write key (after ReLU; normalised when consolidated).
     pub hebb_key: Tensor,
-    /// `[N, K]` Hebbian read query (after ReLU).
+    /// `[N, K]` Hebbian read query (after ReLU, z-normalised with the key
+    /// statistics).
     pub hebb_query: Tensor,
 }
 
@@ -162,6 +163,9 @@ pub struct MemoryRead {
     pub combined: Tensor,
     /// `[N, heads, L]` episodic attention (zeros for empty or unfilled slots).
     pub attention: Tensor,
+    /// `[N, heads, 1, S]` the combining attention on each readout token
+    /// (episodic, then Hebbian).
+    pub token_attention: Tensor,
 }
 
 /// The memory module.
@@ -188,10 +192,16 @@ pub struct Memory {
     hebb_aggregate: nn::Linear,
     hebb_read_key: LinearStack,
     hebb_read_value: LinearStack,
-    /// γ₊ meta-parameters `[K, V]` (used as exp(A) > 0).
+    /// γ₊ meta-parameters `[K, V]`, used raw (bimrl-spec.md D17).
     pub hebb_a: Tensor,
-    /// γ₋ meta-parameters `[V, V]` (used as exp(B) > 0).
+    /// γ₋ meta-parameters `[V, V]`, used raw.
     pub hebb_b: Tensor,
+    /// Running statistics of the Hebbian keys (z-normalised before C = KᵀV,
+    /// R = KᵀK and for the read query); moved only by the learner.
+    pub hebb_key_norm: RunningNorm,
+    /// Running statistics of the Hebbian values (normalised before C; the
+    /// readout is de-normalised with them).
+    pub hebb_value_norm: RunningNorm,
     // Combination.
     combine_query1: nn::Linear,
     combine_query2: nn::Linear,
@@ -247,6 +257,8 @@ impl Memory {
                     stdev: 0.01,
                 },
             ),
+            hebb_key_norm: RunningNorm::new(&heb / "key_norm", k),
+            hebb_value_norm: RunningNorm::new(&heb / "value_norm", v),
             combine_query1: linear(&comb / "query1", controller_flat, controller_flat, 1.0),
             combine_query2: linear(&comb / "query2", controller_flat, v, 1.0),
             combine_q: linear_no_bias(&comb / "q", v, v),
@@ -270,10 +282,12 @@ impl Memory {
                 .forward(&self.epi_query.forward(&epi_in))
                 .reshape([m, self.cfg.read_heads, self.key_size]),
             hebb_key: self.hebb_key.forward(&hebb_in),
-            hebb_query: self
-                .hebb_query_out
-                .forward(&self.hebb_query.forward(&hebb_in))
-                .relu(),
+            hebb_query: self.hebb_key_norm.forward(
+                &self
+                    .hebb_query_out
+                    .forward(&self.hebb_query.forward(&hebb_in))
+                    .relu(),
+            ),
         }
     }
 
@@ -321,23 +335,32 @@ impl Memory {
         let mut tokens_v = vec![epi_v];
         if self.cfg.hebbian {
             let raw = q.hebb_query.unsqueeze(1).bmm(&state.hebb).squeeze_dim(1);
-            let agg = self.hebb_aggregate.forward(&raw);
+            let agg = self
+                .hebb_aggregate
+                .forward(&self.hebb_value_norm.denormalize(&raw));
             let written = state.hebb_written.unsqueeze(1);
             tokens_k.push(self.hebb_read_key.forward(&agg) * &written);
             tokens_v.push(self.hebb_read_value.forward(&agg) * &written);
         }
         let keys = Tensor::stack(&tokens_k, 1); // [N, S, V]
         let values = Tensor::stack(&tokens_v, 1);
-        let combined = self.combine_readouts(controller, &keys, &values);
+        let (combined, token_attention) = self.combine_readouts(controller, &keys, &values);
         MemoryRead {
             combined,
             attention,
+            token_attention,
         }
     }
 
     /// The combined readout m_t: the controller's previous state, flattened
-    /// `controller [N, U·H]`, queries the readout tokens `[N, S, V]`.
-    pub fn combine_readouts(&self, controller: &Tensor, keys: &Tensor, values: &Tensor) -> Tensor {
+    /// `controller [N, U·H]`, queries the readout tokens `[N, S, V]`. Also
+    /// returns the attention on each token `[N, heads, 1, S]`.
+    pub fn combine_readouts(
+        &self,
+        controller: &Tensor,
+        keys: &Tensor,
+        values: &Tensor,
+    ) -> (Tensor, Tensor) {
         let query = self
             .combine_query2
             .forward(&self.combine_query1.forward(controller));
@@ -431,7 +454,10 @@ impl Memory {
             lr: self.cfg.hebb_lr,
             steps: self.cfg.hebb_steps,
         };
-        let (a, b) = (self.hebb_a.exp(), self.hebb_b.exp());
+        let (a, b) = (&self.hebb_a, &self.hebb_b);
+        // Consolidation sees z-normalised keys and values (D17).
+        let keys = self.hebb_key_norm.forward(&keys);
+        let vals = self.hebb_value_norm.forward(&vals);
         let mut w = Tensor::zeros([n, k, v], (Kind::Float, device));
         let mut written = Tensor::zeros([n], (Kind::Float, device));
         let mut raws = Vec::new();
@@ -452,7 +478,7 @@ impl Memory {
                 let picked = &keys * chosen.unsqueeze(2);
                 let kt = picked.transpose(1, 2);
                 let gate = e.gate.reshape([-1, 1, 1]);
-                w = hebbian_update(&w, &a, &b, &kt.bmm(&vals), &kt.bmm(&picked), &rule, &gate);
+                w = hebbian_update(&w, a, b, &kt.bmm(&vals), &kt.bmm(&picked), &rule, &gate);
                 written = written.maximum(&e.gate);
             }
             if let Some(keep) = &e.keep {
@@ -466,7 +492,9 @@ impl Memory {
         let written = Tensor::cat(&flags, 1)
             .transpose(0, 1)
             .reshape([t_len * n, 1]);
-        let agg = self.hebb_aggregate.forward(&raw);
+        let agg = self
+            .hebb_aggregate
+            .forward(&self.hebb_value_norm.denormalize(&raw));
         (
             self.hebb_read_key.forward(&agg) * &written,
             self.hebb_read_value.forward(&agg) * &written,
@@ -480,13 +508,38 @@ impl Memory {
         (self.epi_value.forward(&o3), self.hebb_value.forward(&o3))
     }
 
+    /// The raw (unnormalised) Hebbian write keys and values of `(obs [M, 148],
+    /// belief [M, 2·latent], o3 [M, V])` steps: what the running statistics
+    /// are fitted on.
+    pub fn hebbian_keys_values(
+        &self,
+        obs: &Tensor,
+        belief: &Tensor,
+        o3: &Tensor,
+    ) -> (Tensor, Tensor) {
+        let hebb_in = Tensor::cat(&[self.hebb_state.forward(obs), belief.shallow_clone()], 1);
+        (
+            self.hebb_key.forward(&hebb_in),
+            self.hebb_value.forward(&o3.detach()),
+        )
+    }
+
+    /// Folds raw Hebbian keys `[M, K]` and values `[M, V]` into the running
+    /// statistics (the learner calls this between updates, never while
+    /// acting or recomputing).
+    pub fn update_hebbian_norms(&mut self, keys: &Tensor, values: &Tensor) {
+        self.hebb_key_norm.update(keys);
+        self.hebb_value_norm.update(values);
+    }
+
     /// Whether the Hebbian memory is on.
     pub fn hebbian(&self) -> bool {
         self.cfg.hebbian
     }
 
-    /// Multi-head attention of one query `[N, V]` over `S` tokens `[N, S, V]`.
-    fn combine(&self, query: &Tensor, keys: &Tensor, values: &Tensor) -> Tensor {
+    /// Multi-head attention of one query `[N, V]` over `S` tokens `[N, S, V]`:
+    /// the output and the attention `[N, heads, 1, S]`.
+    fn combine(&self, query: &Tensor, keys: &Tensor, values: &Tensor) -> (Tensor, Tensor) {
         let n = query.size()[0];
         let s = keys.size()[1];
         let heads = self.cfg.combine_heads;
@@ -504,8 +557,10 @@ impl Memory {
             .transpose(1, 2);
         let att =
             (q.matmul(&k.transpose(2, 3)) * (1.0 / (d as f64).sqrt())).softmax(3, Kind::Float);
-        self.combine_out
-            .forward(&att.matmul(&v).reshape([n, self.value_size]))
+        let out = self
+            .combine_out
+            .forward(&att.matmul(&v).reshape([n, self.value_size]));
+        (out, att)
     }
 
     /// Writes step t's slot: keys from the queries, values from the controller
@@ -623,23 +678,23 @@ impl Memory {
 
     /// Consolidates the ending episode of envs with `ending [N] = 1` into
     /// their Hebbian matrix: W ← W + η·ΔW, `hebb_steps` times, with
-    /// ΔW = exp(A)·(w_max − W)ᵀ·C − (exp(B)·Wᵀ·R)ᵀ, C = KᵀV, R = KᵀK over the
-    /// consolidated slots.
+    /// ΔW = A·(w_max − W)ᵀ·C − (B·Wᵀ·R)ᵀ, C = KᵀV, R = KᵀK over the
+    /// consolidated slots' z-normalised keys and values (A, B raw: D17).
     pub fn consolidate(&self, state: &mut MemoryState, ending: &Tensor) {
         if !self.cfg.hebbian {
             return;
         }
         let chosen = self.consolidation_mask(state).unsqueeze(2); // [N, L, 1]
-        let keys = &state.hebb_keys * &chosen;
-        let values = &state.hebb_values;
+        let keys = self.hebb_key_norm.forward(&state.hebb_keys) * &chosen;
+        let values = self.hebb_value_norm.forward(&state.hebb_values);
         let kt = keys.transpose(1, 2);
-        let corr = kt.bmm(values); // [N, K, V]
+        let corr = kt.bmm(&values); // [N, K, V]
         let reg = kt.bmm(&keys); // [N, K, K]
         let gate = (ending * state.len.gt(0.0).to_kind(Kind::Float)).reshape([-1, 1, 1]);
         let w = hebbian_update(
             &state.hebb,
-            &self.hebb_a.exp(),
-            &self.hebb_b.exp(),
+            &self.hebb_a,
+            &self.hebb_b,
             &corr,
             &reg,
             &HebbianRule {

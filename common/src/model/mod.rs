@@ -109,6 +109,12 @@ pub struct SequenceOutput {
     /// What each step wrote into and would query the episodic memory with
     /// (for the memory-retrieval loss).
     pub memory_events: Option<MemoryEvents>,
+    /// `[T, N]` mean weight of the combining attention on the Hebbian token
+    /// (only from a live pass outside acting with grad off: diagnostics).
+    pub hebbian_attention: Option<Tensor>,
+    /// `[E, 3, N]` per consolidation step: max |W|, ‖W‖_F and 1 for the envs
+    /// that consolidated (same passes as `hebbian_attention`).
+    pub hebbian_consolidations: Option<Tensor>,
 }
 
 /// Per-step episodic memory events of a forward pass.
@@ -135,6 +141,18 @@ pub struct ActOutput {
     pub values: Tensor,
     /// The full one-step output (T = 1).
     pub output: SequenceOutput,
+}
+
+/// Why an action could not be chosen.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ActError {
+    /// The policy's logits hold a NaN or an infinity (non-finite weights or
+    /// inputs): no probability distribution to sample from.
+    #[error("non-finite policy logits for env slots {slots:?}")]
+    NonFiniteLogits {
+        /// The env slots whose row is bad.
+        slots: Vec<usize>,
+    },
 }
 
 /// The acting network (everything actors need; the training-only decoders
@@ -389,6 +407,8 @@ impl Model {
         let mut controller_out = None;
         let mut memory_read = None;
         let mut memory_events = None;
+        let mut hebbian_attention = None;
+        let mut hebbian_consolidations = None;
         if let (Some(controller), Some(fused), Some(ckv)) =
             (&self.controller, &prep.fused, &prep.controller)
         {
@@ -491,6 +511,8 @@ impl Model {
             if !pass.reads.is_empty() {
                 memory_read = Some(Tensor::cat(&pass.reads, 0));
             }
+            hebbian_attention = pass.hebb_attention;
+            hebbian_consolidations = pass.consolidations;
         }
 
         let features = self
@@ -513,6 +535,8 @@ impl Model {
             controller_out: controller_out.map(seq),
             memory_read: memory_read.map(seq),
             memory_events,
+            hebbian_attention,
+            hebbian_consolidations,
         };
         (output, new_state)
     }
@@ -548,6 +572,8 @@ impl Model {
         let mut reads = Vec::with_capacity(t_len);
         let mut written = Vec::new();
         let mut events = Vec::new();
+        let mut hebb_attention = Vec::new();
+        let mut consolidations = Vec::new();
         let (mem, q_steps, mut mem_state, exclusive, record, tokens) = match memory {
             LoopMemory::Live(q, ms, exclusive, record) => (
                 self.memory.as_ref(),
@@ -562,6 +588,9 @@ impl Model {
             }
             LoopMemory::None => (None, None, None, false, false, None),
         };
+        // Memory diagnostics only on a plain live pass outside acting (the
+        // learner's current-weights pass): acting and recomputing never pay.
+        let diagnose = !exclusive && !record;
         for ti in 0..t_len {
             let t = ti as i64;
             if cx.task_flags[ti] {
@@ -576,6 +605,20 @@ impl Model {
                             events.push(recorded_consolidation(mem, ms, &ending, t, t_len as i64));
                         }
                         mem.consolidate(ms, &ending);
+                        if diagnose && mem.hebbian() {
+                            let dims = [1i64, 2];
+                            consolidations.push(Tensor::stack(
+                                &[
+                                    ms.hebb.abs().amax(dims.as_slice(), false),
+                                    ms.hebb
+                                        .square()
+                                        .sum_dim_intlist(dims.as_slice(), false, Kind::Float)
+                                        .sqrt(),
+                                    ending.shallow_clone(),
+                                ],
+                                0,
+                            ));
+                        }
                         ms.reset_episode(&(1.0 - &ending));
                     }
                     if cx.task_flags[ti] {
@@ -590,10 +633,19 @@ impl Model {
                         }
                         ms.reset_task(&cx.keep_task.get(t));
                     }
-                    Some(mem.read(ms, &q[ti], &h3, exclusive).combined)
+                    let r = mem.read(ms, &q[ti], &h3, exclusive);
+                    if diagnose && mem.hebbian() {
+                        // [N, heads, 1, S] → mean weight on the Hebbian token [N].
+                        hebb_attention.push(r.token_attention.select(3, 1).mean_dim(
+                            [1i64, 2].as_slice(),
+                            false,
+                            Kind::Float,
+                        ));
+                    }
+                    Some(r.combined)
                 }
                 (Some(mem), _, _, Some(tok)) => {
-                    Some(mem.combine_readouts(&h3, &tok.keys[ti], &tok.values[ti]))
+                    Some(mem.combine_readouts(&h3, &tok.keys[ti], &tok.values[ti]).0)
                 }
                 _ => None,
             };
@@ -623,6 +675,8 @@ impl Model {
             values: (!written.is_empty()).then(|| Tensor::cat(&written, 0)),
             memory: mem_state,
             events,
+            hebb_attention: (!hebb_attention.is_empty()).then(|| Tensor::stack(&hebb_attention, 0)),
+            consolidations: (!consolidations.is_empty()).then(|| Tensor::stack(&consolidations, 0)),
         }
     }
 
@@ -685,13 +739,13 @@ impl Model {
 
     /// One step for `N` env slots under no-grad: samples (or, with `greedy`,
     /// takes the argmax of) the policy and advances `state`. `inputs` hold
-    /// T = 1 step.
+    /// T = 1 step. Non-finite logits are an error, never a panic.
     pub fn act(
         &self,
         state: &mut RecurrentState,
         inputs: &SequenceInputs,
         greedy: bool,
-    ) -> ActOutput {
+    ) -> Result<ActOutput, ActError> {
         self.act_impl(state, inputs, greedy, None)
     }
 
@@ -703,7 +757,7 @@ impl Model {
         state: &mut RecurrentState,
         inputs: &SequenceInputs,
         greedy: bool,
-    ) -> ActOutput {
+    ) -> Result<ActOutput, ActError> {
         self.act_impl(state, inputs, greedy, Some(prepared))
     }
 
@@ -713,13 +767,24 @@ impl Model {
         inputs: &SequenceInputs,
         greedy: bool,
         prepared: Option<&Prepared>,
-    ) -> ActOutput {
+    ) -> Result<ActOutput, ActError> {
         tch::no_grad(|| {
             // The state's memory tensors are updated in place: they belong to
             // `state`, which is replaced by the result right after.
             let (output, new_state) = self.forward_impl(inputs, state, true, prepared);
             *state = new_state;
             let logits = output.logits.get(0); // [N, 7]
+            let finite = logits.isfinite().all_dim(1, false);
+            if !bool::try_from(finite.all()).unwrap_or(false) {
+                let rows = Vec::<bool>::try_from(finite.to_device(Device::Cpu)).unwrap_or_default();
+                let slots = rows
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, ok)| !**ok)
+                    .map(|(i, _)| i)
+                    .collect();
+                return Err(ActError::NonFiniteLogits { slots });
+            }
             let actions = if greedy {
                 logits.argmax(1, false)
             } else {
@@ -731,13 +796,13 @@ impl Model {
             let log_probs = action_log_probs(&logits, &actions);
             let entropy = policy_entropy(&logits);
             let values = output.values.get(0);
-            ActOutput {
+            Ok(ActOutput {
                 actions,
                 log_probs,
                 entropy,
                 values,
                 output,
-            }
+            })
         })
     }
 }
@@ -813,6 +878,11 @@ struct LevelsPass {
     values: Option<Tensor>,
     memory: Option<memory::MemoryState>,
     events: Vec<memory::HebbianEvent>,
+    /// `[T, N]` combining attention on the Hebbian token (diagnostic passes).
+    hebb_attention: Option<Tensor>,
+    /// `[E, 3, N]` max |W|, ‖W‖ and the gate after each consolidation step
+    /// (diagnostic passes).
+    consolidations: Option<Tensor>,
 }
 
 /// The consolidation about to happen at step `t`, as a Hebbian event over

@@ -136,9 +136,10 @@ fn every_preset_produces_the_documented_shapes() {
                 [6.0, 3.0, 6.0],
                 "{name}"
             );
+            let hebbian = cfg.memory.as_ref().is_some_and(|m| m.hebbian);
             assert_eq!(
                 Vec::<f32>::try_from(&m.hebb_written).expect("w"),
-                [0.0, 1.0, 0.0],
+                [0.0, if hebbian { 1.0 } else { 0.0 }, 0.0],
                 "{name}"
             );
         }
@@ -153,7 +154,8 @@ fn every_preset_produces_the_documented_shapes() {
 fn one_step_and_whole_sequence_paths_agree_across_boundaries() {
     for name in ["bimrl", "bimrl-no-value-pred", "varibad", "rl2"] {
         let cfg = ModelConfig::preset(name, 12).expect(name);
-        let agent = Agent::new(&cfg, CPU, 3);
+        let mut agent = Agent::new(&cfg, CPU, 3);
+        fit_hebbian_norms(&mut agent);
         let (t_len, n) = (30, 3);
         // Env 0: episodes start at 0, 9, 20. Env 1: a new task at 14.
         // Env 2: episodes of 12 steps (the full capacity), then a task start.
@@ -170,7 +172,10 @@ fn one_step_and_whole_sequence_paths_agree_across_boundaries() {
         let mut step_state = agent.model.initial_state(n, CPU);
         let mut per_step: Vec<Vec<(&'static str, Tensor)>> = Vec::new();
         for t in 0..t_len {
-            let out = agent.model.act(&mut step_state, &step_of(&x, t), true);
+            let out = agent
+                .model
+                .act(&mut step_state, &step_of(&x, t), true)
+                .expect("act");
             per_step.push(outputs_of(&out.output));
         }
         for (i, (field, whole)) in outputs_of(&seq).into_iter().enumerate() {
@@ -188,6 +193,32 @@ fn one_step_and_whole_sequence_paths_agree_across_boundaries() {
             assert!(max_diff(a, b) < 1e-5, "{name}: final states differ");
         }
     }
+}
+
+/// Moves the Hebbian running statistics away from the identity (mean 0,
+/// variance 1), so the tests exercise the normalisation they configure.
+fn fit_hebbian_norms(agent: &mut Agent) {
+    if let Some(mem) = agent.model.memory.as_mut() {
+        let (keys, values) = norm_fit_batch();
+        mem.update_hebbian_norms(&keys, &values);
+    }
+}
+
+/// `[n, d]` values in [0, 1) from a fixed pattern (no global RNG: tests run
+/// in parallel and libtorch's generator is shared).
+fn pattern(n: i64, d: i64, phase: f64) -> Tensor {
+    ((Tensor::arange(n * d, (Kind::Float, CPU)) * 0.7311 + phase).sin() * 43.758)
+        .frac()
+        .abs()
+        .view([n, d])
+}
+
+/// The batch `fit_hebbian_norms` fits: keys in [0.5, 3.5), values in [−0.1, 0.1).
+fn norm_fit_batch() -> (Tensor, Tensor) {
+    (
+        pattern(64, 48, 0.1) * 3.0 + 0.5,
+        pattern(64, 16, 0.2) * 0.2 - 0.1,
+    )
 }
 
 #[test]
@@ -421,4 +452,181 @@ fn describe_lists_modules_with_parameter_counts() {
         text.starts_with(&format!("model (bimrl): {total} parameters")),
         "{text}"
     );
+}
+
+#[test]
+fn consolidation_uses_the_raw_meta_parameters_and_normalised_keys_and_values() {
+    let cfg = ModelConfig::bimrl(6);
+    let mut agent = Agent::new(&cfg, CPU, 0);
+    fit_hebbian_norms(&mut agent);
+    let mem = agent.model.memory.as_ref().expect("memory");
+    // Signed meta-parameters: exp(·) or any positivity map would change W.
+    tch::no_grad(|| {
+        let (mut a, mut b) = (mem.hebb_a.shallow_clone(), mem.hebb_b.shallow_clone());
+        a.copy_(&((pattern(48, 16, 0.3) - 0.5) * 0.6));
+        b.copy_(&((pattern(16, 16, 0.4) - 0.5) * 0.6));
+    });
+    let mut state = MemoryState::zeros(&cfg, 2, CPU);
+    state.len = Tensor::from_slice(&[4.0f32, 2.0]);
+    state.hebb_keys = pattern(12, 48, 0.5).view([2, 6, 48]) * 3.0 + 0.5;
+    state.hebb_values = pattern(12, 16, 0.6).view([2, 6, 16]) * 0.2 - 0.1;
+    state.refs = pattern(2, 6, 0.7);
+    state.hebb = (pattern(96, 16, 0.8).view([2, 48, 16]) - 0.5) * 0.02;
+    let chosen = mem.consolidation_mask(&state).unsqueeze(2);
+    // The statistics the norms were fitted on (count 64, prior count 1e-4).
+    let (fit_k, fit_v) = norm_fit_batch();
+    let z = |x: &Tensor, fit: &Tensor| {
+        let mean = fit.mean_dim(0, false, Kind::Float);
+        let std = fit.var_dim(0, false, false).sqrt();
+        (x - mean) / std
+    };
+    let keys = z(&state.hebb_keys, &fit_k) * &chosen;
+    let values = z(&state.hebb_values, &fit_v);
+    let want = hebbian_update(
+        &state.hebb,
+        &mem.hebb_a.detach(),
+        &mem.hebb_b.detach(),
+        &keys.transpose(1, 2).bmm(&values),
+        &keys.transpose(1, 2).bmm(&keys),
+        &HebbianRule {
+            w_max: 0.1,
+            lr: 1e-4,
+            steps: 4,
+        },
+        &Tensor::ones([2, 1, 1], (Kind::Float, CPU)),
+    );
+    let ending = Tensor::ones([2], (Kind::Float, CPU));
+    let before = state.hebb.shallow_clone();
+    tch::no_grad(|| mem.consolidate(&mut state, &ending));
+    let moved = (&state.hebb - &before).abs().max().double_value(&[]);
+    let off = (&state.hebb - &want).abs().max().double_value(&[]);
+    assert!(moved > 1e-4, "the update must move W (moved {moved})");
+    assert!(off < 1e-3 * moved, "W off by {off} (moved {moved})");
+}
+
+/// Per slot: previous action, reward, episode start, task start.
+type Prev = (i64, f32, f32, f32);
+
+/// Plays one task per seed on `env_id` with the untrained model (every slot
+/// of one batch) and returns the largest |W| seen after any consolidation.
+fn largest_hebbian_weight(env_id: &str, seeds: u64) -> f64 {
+    use crate::minigrid::{lookup, Action, MetaTask};
+    let spec = lookup(env_id).expect("env");
+    let cfg = ModelConfig::preset("bimrl", i64::from(spec.max_steps)).expect("bimrl");
+    let agent = Agent::new(&cfg, CPU, 9);
+    let n = seeds as usize;
+    let mut tasks: Vec<MetaTask> = (0..seeds)
+        .map(|s| {
+            let mut t = MetaTask::new(spec, 4);
+            t.reset_task(1000 + s);
+            t
+        })
+        .collect();
+    let mut state = agent.model.initial_state(n as i64, CPU);
+    let mut prev: Vec<Prev> = vec![(0, 0.0, 1.0, 1.0); n];
+    // Uniformly random play from a local stream: diverse keys, and no draw
+    // from libtorch's shared generator (tests run in parallel).
+    let mut rng = crate::minigrid::splitmix::SplitMix64::for_seed(5);
+    let mut views: Vec<[u8; 147]> = tasks.iter().map(|t| t.observation().image).collect();
+    let mut largest = 0f64;
+    let mut consolidations = 0;
+    while tasks.iter().any(|t| !t.is_finished()) {
+        let images: Vec<f32> = views.iter().flatten().map(|&v| f32::from(v)).collect();
+        let col = |f: &dyn Fn(&Prev) -> f32| {
+            Tensor::from_slice(&prev.iter().map(f).collect::<Vec<f32>>()).view([1, n as i64])
+        };
+        let x = SequenceInputs {
+            images: Tensor::from_slice(&images).view([1, n as i64, 147]),
+            prev_actions: col(&|p| p.0 as f32).to_kind(Kind::Int64),
+            rewards: col(&|p| p.1),
+            episode_start: col(&|p| p.2),
+            task_start: col(&|p| p.3),
+            latent_noise: Tensor::zeros([1, n as i64, 8], (Kind::Float, CPU)),
+        };
+        let ended: Vec<bool> = prev.iter().map(|p| p.2 == 1.0 && p.3 == 0.0).collect();
+        agent.model.act(&mut state, &x, true).expect("act");
+        if ended.iter().any(|&e| e) {
+            // This step consolidated the episodes that just ended.
+            let w = &state.memory.as_ref().expect("memory").hebb;
+            for (i, _) in ended.iter().enumerate().filter(|(_, &e)| e) {
+                largest = largest.max(w.get(i as i64).abs().max().double_value(&[]));
+                consolidations += 1;
+            }
+        }
+        let actions: Vec<i64> = (0..n).map(|_| (rng.next_u64() % 7) as i64).collect();
+        for (i, task) in tasks.iter_mut().enumerate() {
+            if task.is_finished() {
+                // Finished slots keep stepping their last view; nothing is consolidated.
+                prev[i] = (0, 0.0, 0.0, 0.0);
+                continue;
+            }
+            let step = task.step(Action::from_index(actions[i] as usize).expect("action"));
+            views[i] = if step.episode_end {
+                task.terminal_observation().image
+            } else {
+                task.observation().image
+            };
+            prev[i] = if step.task_end {
+                // The slot idles from here on as a fresh (empty) task.
+                (0, 0.0, 1.0, 1.0)
+            } else {
+                let end = f32::from(u8::from(step.episode_end));
+                (actions[i], step.reward as f32, end, 0.0)
+            };
+        }
+    }
+    assert_eq!(
+        consolidations,
+        3 * n,
+        "{env_id}: three consolidations per task"
+    );
+    largest
+}
+
+#[test]
+fn the_hebbian_matrix_stays_bounded_over_whole_tasks() {
+    // w_max = 0.1: a stable rule keeps |W| near it; the exp(A), exp(B) rule on
+    // raw ReLU keys grew it to hundreds on KeyCorridor within one task.
+    for env in ["MiniGrid-KeyCorridorS3R2-v0", "MiniGrid-MultiRoom-N6-v0"] {
+        let largest = largest_hebbian_weight(env, 20);
+        assert!(
+            largest.is_finite() && largest <= 1.0,
+            "{env}: max |W| = {largest}"
+        );
+    }
+}
+
+#[test]
+fn non_finite_weights_are_refused_and_never_panic_when_acting() {
+    let cfg = ModelConfig::preset("bimrl", 10).expect("bimrl");
+    let good = Agent::new(&cfg, CPU, 1);
+    let mut actor = Agent::new(&cfg, CPU, 2);
+    let mut blob = Vec::new();
+    good.vs.save_to_stream(&mut blob).expect("save");
+    actor.load_weights_blob(&blob).expect("finite weights load");
+    // One NaN weight anywhere: refused, and nothing of it is loaded.
+    let bad = Agent::new(&cfg, CPU, 3);
+    let poisoned = bad.vs.variables()["policy.actor_out.weight"].shallow_clone();
+    tch::no_grad(|| {
+        let _ = poisoned.get(0).get(0).fill_(f64::NAN);
+    });
+    let mut bad_blob = Vec::new();
+    bad.vs.save_to_stream(&mut bad_blob).expect("save");
+    let err = actor.load_weights_blob(&bad_blob).unwrap_err().to_string();
+    assert!(
+        err.contains("policy.actor_out.weight") && err.contains("non-finite"),
+        "{err}"
+    );
+    let x = inputs(&actor, 1, 2, &[], &[(0, 0), (0, 1)]);
+    let (want, _) = good.model.forward(&x, &good.model.initial_state(2, CPU));
+    let (got, _) = actor.model.forward(&x, &actor.model.initial_state(2, CPU));
+    assert_eq!(
+        max_diff(&want.logits, &got.logits),
+        0.0,
+        "the refused blob changed weights"
+    );
+    // Acting on bad weights is an error naming the env slots, not a panic.
+    let mut state = bad.model.initial_state(2, CPU);
+    let err = bad.model.act(&mut state, &x, false).unwrap_err();
+    assert_eq!(err, super::ActError::NonFiniteLogits { slots: vec![0, 1] });
 }

@@ -7,13 +7,13 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde_json::Value;
-use tch::{nn, Device};
+use tch::{nn, Device, Tensor};
 
 use super::config::ModelConfig;
 use super::Model;
 
 /// Bumped whenever the weight layout changes incompatibly.
-pub const WEIGHTS_FORMAT_VERSION: u32 = 1;
+pub const WEIGHTS_FORMAT_VERSION: u32 = 2;
 /// File holding the tensors.
 pub const WEIGHTS_FILE: &str = "weights.safetensors";
 /// File holding the format version and the config.
@@ -55,6 +55,9 @@ pub enum WeightsError {
     /// The stored config is invalid.
     #[error(transparent)]
     Config(#[from] super::config::ConfigError),
+    /// A tensor holds a NaN or an infinity: refused, nothing loaded.
+    #[error("weights refused: {0} holds a non-finite value")]
+    NonFinite(String),
 }
 
 /// A model and the VarStore owning its weights.
@@ -78,6 +81,21 @@ impl Agent {
     /// The config.
     pub fn config(&self) -> &ModelConfig {
         self.model.config()
+    }
+
+    /// Loads weights in libtorch's stream format (what the learner
+    /// broadcasts), refusing, with nothing changed, a blob that holds a NaN
+    /// or an infinity in any tensor.
+    pub fn load_weights_blob(&mut self, blob: &[u8]) -> Result<(), WeightsError> {
+        let named = Tensor::load_multi_from_stream(std::io::Cursor::new(blob))?;
+        if let Some((name, _)) = named
+            .iter()
+            .find(|(_, t)| !bool::try_from(t.isfinite().all()).unwrap_or(false))
+        {
+            return Err(WeightsError::NonFinite(name.clone()));
+        }
+        self.vs.load_from_stream(std::io::Cursor::new(blob))?;
+        Ok(())
     }
 
     /// Writes `weights.safetensors` and `model.json` into `dir`.

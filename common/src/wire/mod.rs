@@ -26,7 +26,9 @@ pub mod pb {
 
 /// Version of the wire protocol spoken by this build; bumped whenever the
 /// meaning of an existing field changes. The handshake refuses a mismatch.
-pub const PROTOCOL_VERSION: u32 = 1;
+/// 2: `Trajectory.images` shows the terminal observation at an episode start
+/// inside a task.
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Largest `data` of one [`pb::WeightsChunk`]: 1 MiB keeps every frame far
 /// below gRPC's customary 4 MiB message limit, whatever the model size.

@@ -15,7 +15,8 @@ pub fn hebbian_l2(a: &Tensor, b: &Tensor, coef: f64) -> Tensor {
 /// Squared error between the memory's readout for `query_times [B, Q]`
 /// (int64 step indices) and the values those events stored, each query
 /// seeing the events of its own episode (`episode [T, B]` int64 ids, `valid
-/// [T, B]`), as at the episode's end.
+/// [T, B]`), as at the episode's end; divided by the mean squared stored
+/// value, so the loss is scale-free (1 for a zero readout).
 pub fn retrieval_loss(
     memory: &Memory,
     events: &MemoryEvents,
@@ -49,8 +50,14 @@ pub fn retrieval_loss(
         * ok.unsqueeze(1); // [B, Q, T]
     let q_ok = ok.gather(1, query_times, false); // [B, Q]
     let pred = memory.retrieve(&picked_queries, &keys, &values, &visible);
-    let err = (pred - target).square().mean_dim(2, false, Kind::Float) * &q_ok;
-    err.sum(Kind::Float) / q_ok.sum(Kind::Float).clamp_min(1.0)
+    let err = (pred - &target).square().mean_dim(2, false, Kind::Float) * &q_ok;
+    // Relative to the stored values' own scale (detached): the values are
+    // encodings of controller outputs whose scale drifts freely, and a raw
+    // squared error grows with its square (it reached 1e10 in a long run)
+    // while carrying no more information.
+    let n = q_ok.sum(Kind::Float).clamp_min(1.0);
+    let scale = (target.square().mean_dim(2, false, Kind::Float) * &q_ok).sum(Kind::Float) / &n;
+    err.sum(Kind::Float) / n / (scale + 1e-8)
 }
 
 #[cfg(test)]
