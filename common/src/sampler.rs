@@ -363,6 +363,90 @@ pub struct SampleError {
     pub source: ActError,
 }
 
+/// One task per slot stepped in lockstep by the caller's actions, without
+/// recording: the model inputs of every step exactly as [`Sampler`] builds
+/// them (the terminal observation after an episode end), for tests and
+/// diagnostics that look at the model's state between steps. A finished
+/// slot idles as an empty fresh task (task start once, then blank steps).
+#[derive(Debug)]
+pub struct Lockstep {
+    tasks: Vec<MetaTask>,
+    /// Per slot: previous action, reward, episode start, task start.
+    prev: Vec<(i64, f32, bool, bool)>,
+    views: Vec<[u8; IMAGE_LEN]>,
+}
+
+impl Lockstep {
+    /// Slot i plays `seeds[i]`'s layout for `episodes` episodes.
+    pub fn new(spec: EnvSpec, episodes: usize, seeds: &[u64]) -> Lockstep {
+        let tasks: Vec<MetaTask> = seeds
+            .iter()
+            .map(|&s| {
+                let mut t = MetaTask::new(spec, episodes);
+                t.reset_task(s);
+                t
+            })
+            .collect();
+        Lockstep {
+            views: tasks.iter().map(|t| t.observation().image).collect(),
+            prev: vec![(0, 0.0, true, true); seeds.len()],
+            tasks,
+        }
+    }
+
+    /// Whether every task is over.
+    pub fn finished(&self) -> bool {
+        self.tasks.iter().all(MetaTask::is_finished)
+    }
+
+    /// Slots whose next step starts an episode inside a task (the model
+    /// consolidates their ending episode on it).
+    pub fn episode_boundaries(&self) -> Vec<bool> {
+        self.prev.iter().map(|p| p.2 && !p.3).collect()
+    }
+
+    /// The next step's inputs (T = 1), with zero latent noise of `latent` dims.
+    pub fn inputs(&self, latent: i64, device: Device) -> SequenceInputs {
+        let n = self.tasks.len() as i64;
+        let images: Vec<f32> = self.views.iter().flatten().map(|&v| f32::from(v)).collect();
+        let row = |v: Vec<f32>| Tensor::from_slice(&v).reshape([1, n]).to_device(device);
+        let flag = |b: bool| f32::from(u8::from(b));
+        SequenceInputs {
+            images: Tensor::from_slice(&images)
+                .reshape([1, n, IMAGE_LEN as i64])
+                .to_device(device),
+            prev_actions: Tensor::from_slice(&self.prev.iter().map(|p| p.0).collect::<Vec<i64>>())
+                .reshape([1, n])
+                .to_device(device),
+            rewards: row(self.prev.iter().map(|p| p.1).collect()),
+            episode_start: row(self.prev.iter().map(|p| flag(p.2)).collect()),
+            task_start: row(self.prev.iter().map(|p| flag(p.3)).collect()),
+            latent_noise: Tensor::zeros([1, n, latent], (Kind::Float, device)),
+        }
+    }
+
+    /// Applies one action per slot (ignored for finished tasks).
+    pub fn step(&mut self, actions: &[Action]) {
+        for (i, task) in self.tasks.iter_mut().enumerate() {
+            if task.is_finished() {
+                self.prev[i] = (0, 0.0, false, false);
+                continue;
+            }
+            let s = task.step(actions[i]);
+            self.views[i] = if s.episode_end {
+                task.terminal_observation().image
+            } else {
+                task.observation().image
+            };
+            self.prev[i] = if s.task_end {
+                (0, 0.0, true, true)
+            } else {
+                (actions[i] as i64, s.reward as f32, s.episode_end, false)
+            };
+        }
+    }
+}
+
 /// What the agent observes before its next action. After an episode end
 /// inside a task that is the terminal observation (with the done flag set by
 /// the model), not the reset episode's first one: as in VariBAD's BAMDP

@@ -21,6 +21,9 @@ use crate::service::DEFAULT_INITIAL_CREDITS;
     about = "BIMRL learner: trains BIMRL (or a baseline) on MiniGrid meta-RL tasks"
 )]
 pub struct Args {
+    /// A study (a grid of runs) or its report instead of one run.
+    #[command(subcommand)]
+    pub command: Option<Command>,
     /// Port of the gRPC service actors connect to.
     #[arg(long, default_value_t = 50051)]
     pub port: u16,
@@ -55,8 +58,12 @@ pub struct Args {
     /// TLS private key (PEM).
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
-    /// Drop trajectories acted by weights more than K versions old.
-    #[arg(long, default_value_t = 4)]
+    /// Drop trajectories acted by weights more than K versions old (at
+    /// arrival). Measured (scripts/measure-policy-lag.sh, 2 cores, default
+    /// config): 1 actor trains on tasks 3 versions old, 4 actors on tasks
+    /// up to 9 old, and PPO's clip fraction is 0.16 at lag 3 and 0.13 at
+    /// lag ≥ 4 — stale tasks still carry gradient, so 8 keeps them.
+    #[arg(long, default_value_t = 8)]
     pub max_policy_lag: u64,
     /// Device: cpu or cuda.
     #[arg(long, default_value = "cpu")]
@@ -96,6 +103,38 @@ pub struct Args {
     /// SERVING, 1 otherwise (also on no answer within 3 s). Trains nothing.
     #[arg(long, value_name = "URL")]
     pub health_check: Option<String>,
+}
+
+/// The subcommands; without one, `learner` trains one run.
+#[derive(clap::Subcommand, Debug)]
+pub enum Command {
+    /// Runs every (task, variant, seed) of a study spec as in-process
+    /// training children, `--jobs` at a time; started again it skips
+    /// finished runs and resumes unfinished ones from their checkpoints.
+    Study {
+        /// The study spec (TOML; see results/paper-study.toml).
+        spec: PathBuf,
+        /// Runs at a time (default: the spec's `jobs`, else the core count).
+        #[arg(long)]
+        jobs: Option<usize>,
+        /// List the runs and their state, start nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// Seconds between progress tables when stdout is not a terminal.
+        #[arg(long, default_value_t = 60)]
+        table_every: u64,
+    },
+    /// Writes the study's figures and results page from its runs' CSVs.
+    Report {
+        /// The study spec whose runs to report.
+        spec: PathBuf,
+        /// Where the figures go (default: the spec's out_dir).
+        #[arg(long)]
+        figures: Option<PathBuf>,
+        /// The results page to write.
+        #[arg(long, default_value = "docs/results.md")]
+        page: PathBuf,
+    },
 }
 
 /// How long `--health-check` waits for the connection and the answer together.
@@ -203,6 +242,28 @@ pub fn resolve_config(args: &Args) -> Result<TrainConfig> {
 
 /// Runs the learner.
 pub fn run(args: Args) -> Result<()> {
+    match &args.command {
+        Some(Command::Study {
+            spec,
+            jobs,
+            dry_run,
+            table_every,
+        }) => {
+            let opts = crate::study::StudyOptions {
+                jobs: *jobs,
+                learner_bin: std::env::current_exe().context("locating the learner binary")?,
+                table_every: Duration::from_secs(*table_every),
+                dry_run: *dry_run,
+            };
+            return crate::study::run_study(spec, &opts);
+        }
+        Some(Command::Report {
+            spec,
+            figures,
+            page,
+        }) => return crate::report::write_report(spec, figures.as_deref(), page),
+        None => {}
+    }
     if let Some(addr) = &args.health_check {
         // Exit status 1 for anything but SERVING, as probes expect (not the
         // 2 of main's error path).
@@ -237,8 +298,16 @@ pub fn run(args: Args) -> Result<()> {
             cfg.run.episodes_per_task,
             run_dir.display()
         );
-        let summary =
-            crate::trainer::train_in_process(cfg, &run_dir, device, |line| println!("{line}"))?;
+        let opts = crate::trainer::InProcessOptions {
+            resume: args.resume,
+            checkpoints: crate::recorder::CheckpointPolicy {
+                every: args.checkpoint_every,
+                keep: args.keep_checkpoints as usize,
+            },
+        };
+        let summary = crate::trainer::train_in_process(cfg, &run_dir, device, &opts, |line| {
+            println!("{line}")
+        })?;
         if let Some(last) = summary.curve.last() {
             let rets: Vec<String> = last
                 .eval

@@ -217,9 +217,15 @@ pub struct GuardConfig {
 pub struct EvalConfig {
     /// Evaluate every this many updates (0 = never during training).
     pub every_updates: usize,
-    /// Tasks per evaluation.
+    /// Tasks per evaluation during training (each evaluated greedy and
+    /// sampled).
     pub tasks: usize,
-    /// Argmax actions (otherwise sampled).
+    /// Tasks of the final evaluation at the end of the budget (the same
+    /// held-out tasks for every run).
+    pub final_tasks: usize,
+    /// Which evaluation the progress line and `metrics.csv`'s `eval_*`
+    /// columns show: argmax actions (otherwise sampled); `eval.csv` and
+    /// `final_eval.csv` always hold both.
     pub greedy: bool,
 }
 

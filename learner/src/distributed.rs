@@ -27,7 +27,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
-use common::minigrid::lookup;
 use common::model::Agent;
 use tch::Device;
 use tokio::net::TcpListener;
@@ -36,12 +35,10 @@ use tokio::sync::{mpsc, watch};
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
-use crate::eval::EvalResult;
 use crate::metrics::{serve_metrics, Metrics};
+use crate::recorder::{CheckpointPolicy, RunRecorder};
 use crate::service::{serve, Channels, PolicySnapshot, ServiceConfig, Submitted, TlsIdentity};
-use crate::trainer::{
-    csv_header, diagnostic_values, evaluate_if_due, train_returns, write_csv_row, CurvePoint,
-};
+use crate::trainer::{diagnostic_values, train_returns};
 use crate::update::Learner;
 
 /// How long the trainer waits on an empty queue before it looks at the stop
@@ -436,45 +433,30 @@ impl Trainer {
         Ok(true)
     }
 
-    fn checkpoint(&self, learner: &Learner, times: &mut SectionTimes) -> Result<()> {
-        let started = Instant::now();
-        let dir = checkpoint::save(
-            learner,
-            &self.run_id,
-            &self.run_dir,
-            self.opts.keep_checkpoints,
-        )
-        .context("writing a checkpoint")?;
-        times.checkpoint += started.elapsed().as_secs_f64();
-        tracing::info!(checkpoint = %dir.display(), updates = learner.updates, "checkpoint written");
-        Ok(())
-    }
-
     fn train(&mut self, learner: &mut Learner) -> Result<()> {
         let cfg = self.cfg.clone();
-        let spec = lookup(&cfg.run.env_id)?;
         let episodes = cfg.run.episodes_per_task;
-        let csv_path = self.run_dir.join("metrics.csv");
-        let appending = learner.updates > 0 && csv_path.is_file();
-        let mut csv = std::fs::OpenOptions::new()
-            .create(true)
-            .append(appending)
-            .write(true)
-            .truncate(!appending)
-            .open(&csv_path)
-            .with_context(|| format!("opening {}", csv_path.display()))?;
-        if !appending {
-            writeln!(csv, "{}", csv_header())?;
-        }
+        let mut recorder = if self.opts.discard {
+            None
+        } else {
+            Some(RunRecorder::open(
+                &cfg,
+                &self.run_dir,
+                self.device,
+                learner,
+                &self.run_id,
+                CheckpointPolicy {
+                    every: self.opts.checkpoint_every,
+                    keep: self.opts.keep_checkpoints,
+                },
+            )?)
+        };
         let progress = Progress {
             tty: std::io::stdout().is_terminal(),
         };
         let start = Instant::now();
         let frames_at_start = learner.frames;
         let mut times = SectionTimes::default();
-        let mut curve: Vec<CurvePoint> = Vec::new();
-        let mut last_eval: Option<EvalResult> = None;
-        let mut last_checkpoint = learner.updates;
         let mut tasks = Vec::with_capacity(cfg.sampler.tasks_per_update);
         while learner.frames < cfg.run.total_frames {
             tasks.clear();
@@ -485,7 +467,7 @@ impl Trainer {
                 break;
             }
             let frames: u64 = tasks.iter().map(|t| t.len() as u64).sum();
-            if self.opts.discard {
+            let Some(rec) = recorder.as_mut() else {
                 learner.frames += frames;
                 self.metrics.add_frames(frames);
                 let fps = (learner.frames - frames_at_start) as f64 / start.elapsed().as_secs_f64();
@@ -496,7 +478,7 @@ impl Trainer {
                     self.metrics.actors_connected()
                 ));
                 continue;
-            }
+            };
             let train_returns = train_returns(&tasks, episodes);
             let started = Instant::now();
             let frames_before = learner.frames;
@@ -515,7 +497,7 @@ impl Trainer {
                 // Never publish bad weights. Skipped steps left the weights
                 // as they were, so those are the last good ones to keep.
                 if matches!(err, crate::update::LearnerError::NonFinite { .. }) {
-                    self.checkpoint(learner, &mut times)?;
+                    rec.checkpoint(learner)?;
                 }
                 return Err(err).context("training stopped");
             }
@@ -526,8 +508,7 @@ impl Trainer {
                 .send_replace(Arc::new(PolicySnapshot::new(learner.version(), blob)));
             times.publish += started.elapsed().as_secs_f64();
 
-            let wall = start.elapsed().as_secs_f64();
-            let fps = (learner.frames - frames_at_start) as f64 / wall.max(1e-9);
+            let fps = rec.fps(learner);
             let m = &self.metrics;
             m.add_frames(learner.frames - frames_before);
             m.inc_updates();
@@ -541,33 +522,19 @@ impl Trainer {
             for (name, value) in diagnostic_values(&stats) {
                 m.set_diagnostic(name, value);
             }
+            // Evaluation, the CSV row and the periodic checkpoint.
             let started = Instant::now();
-            if let Some(e) =
-                evaluate_if_due(&cfg, learner, spec, self.device, &mut curve, &mut last_eval)?
-            {
-                times.eval += started.elapsed().as_secs_f64();
+            rec.record(learner, &train_returns, &stats)?;
+            times.eval += started.elapsed().as_secs_f64();
+            if let Some(e) = rec.headline() {
                 for (k, r) in e.returns.iter().enumerate() {
                     m.set_eval_return(k as u32 + 1, *r);
                 }
             }
-            write_csv_row(
-                &mut csv,
-                learner.frames,
-                learner.updates,
-                fps,
-                &train_returns,
-                last_eval.as_ref(),
-                &stats,
-            )?;
-            csv.flush()?;
-            if self.opts.checkpoint_every > 0 && learner.updates % self.opts.checkpoint_every == 0 {
-                self.checkpoint(learner, &mut times)?;
-                last_checkpoint = learner.updates;
-            }
             let wall = start.elapsed().as_secs_f64();
             times.report(m, wall);
-            let eval_ep = last_eval
-                .as_ref()
+            let eval_ep = rec
+                .headline()
                 .and_then(|e| e.returns.last().copied())
                 .map_or_else(|| "-".to_owned(), |r| format!("{r:.3}"));
             progress.show(&format!(
@@ -582,10 +549,10 @@ impl Trainer {
             ));
         }
         progress.finish();
-        if !self.opts.discard {
-            if learner.updates != last_checkpoint || checkpoint::latest(&self.run_dir).is_none() {
-                self.checkpoint(learner, &mut times)?;
-            }
+        if let Some(rec) = recorder.as_mut() {
+            let started = Instant::now();
+            rec.finish(learner)?;
+            times.checkpoint += started.elapsed().as_secs_f64();
             let wall = start.elapsed().as_secs_f64();
             times.report(&self.metrics, wall);
             tracing::info!(
@@ -600,18 +567,9 @@ impl Trainer {
                 "trainer stopped"
             );
             println!(
-                "trainer time: update {:.1} s, publish {:.2} s, receive {:.1} s, eval {:.1} s, checkpoint {:.2} s of {wall:.1} s",
+                "trainer time: update {:.1} s, publish {:.2} s, receive {:.1} s, eval + record {:.1} s, final {:.2} s of {wall:.1} s",
                 times.update, times.publish, times.receive, times.eval, times.checkpoint
             );
-            if !curve.is_empty() {
-                if let Err(err) = crate::plot::learning_curve(
-                    &curve,
-                    &cfg,
-                    &self.run_dir.join("learning_curve.png"),
-                ) {
-                    tracing::warn!(error = %err, "cannot draw the learning curve");
-                }
-            }
         }
         Ok(())
     }

@@ -1,6 +1,6 @@
 //! Evaluation on held-out task seeds (disjoint from every training seed):
-//! per-episode extrinsic return and success rate for episodes 1..N, with
-//! greedy or sampled actions. Episode N (4) is the headline number.
+//! per-episode extrinsic return, success rate and length for episodes 1..N,
+//! with greedy and with sampled actions. Episode N (4) is the headline number.
 
 use common::minigrid::EnvSpec;
 use common::model::Model;
@@ -14,6 +14,8 @@ pub struct EvalResult {
     pub returns: Vec<f64>,
     /// Success rate of episode k.
     pub success: Vec<f64>,
+    /// Mean length (steps) of episode k.
+    pub lengths: Vec<f64>,
     /// Tasks evaluated.
     pub tasks: usize,
 }
@@ -40,6 +42,7 @@ pub fn evaluate(
     sampler.greedy = greedy;
     let mut returns = vec![0.0; episodes];
     let mut success = vec![0.0; episodes];
+    let mut lengths = vec![0.0; episodes];
     let mut done = 0;
     while done < n_tasks {
         let round = (n_tasks - done).min(slots);
@@ -49,13 +52,73 @@ pub fn evaluate(
                 returns[k] += s.returns[k];
                 success[k] += f64::from(u8::from(s.successes[k]));
             }
+            let mut episode = 0;
+            for (t, &start) in traj.episode_start.iter().enumerate() {
+                if start && t > 0 {
+                    episode += 1;
+                }
+                if let Some(l) = lengths.get_mut(episode) {
+                    *l += 1.0;
+                }
+            }
         })?;
         done += round;
     }
     let n = n_tasks.max(1) as f64;
+    let mean = |v: Vec<f64>| v.iter().map(|x| x / n).collect();
     Ok(EvalResult {
-        returns: returns.iter().map(|r| r / n).collect(),
-        success: success.iter().map(|s| s / n).collect(),
+        returns: mean(returns),
+        success: mean(success),
+        lengths: mean(lengths),
         tasks: n_tasks,
     })
+}
+
+/// Greedy and sampled-action evaluations of the same held-out tasks (a
+/// degenerate argmax cannot hide a policy that works, nor the reverse).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalPair {
+    /// Argmax actions.
+    pub greedy: EvalResult,
+    /// Actions sampled from the policy.
+    pub sampled: EvalResult,
+}
+
+/// [`evaluate`] twice on the same seeds: greedy, then sampled.
+pub fn evaluate_pair(
+    model: &Model,
+    spec: EnvSpec,
+    episodes: usize,
+    n_tasks: usize,
+    offset: u64,
+    device: Device,
+) -> Result<EvalPair, SampleError> {
+    Ok(EvalPair {
+        greedy: evaluate(model, spec, episodes, n_tasks, true, offset, device)?,
+        sampled: evaluate(model, spec, episodes, n_tasks, false, offset, device)?,
+    })
+}
+
+/// The header of an evaluation CSV (`eval.csv` during training,
+/// `final_eval.csv` at the end): one row per evaluation and action mode.
+pub fn eval_csv_header(episodes: usize) -> String {
+    let mut cols = vec![
+        "frames".to_owned(),
+        "updates".to_owned(),
+        "mode".to_owned(),
+        "tasks".to_owned(),
+    ];
+    for what in ["return", "success", "length"] {
+        cols.extend((1..=episodes).map(|k| format!("{what}_ep{k}")));
+    }
+    cols.join(",")
+}
+
+/// One evaluation CSV row.
+pub fn eval_csv_row(frames: u64, updates: u64, mode: &str, e: &EvalResult) -> String {
+    let mut row = format!("{frames},{updates},{mode},{}", e.tasks);
+    for v in e.returns.iter().chain(&e.success).chain(&e.lengths) {
+        row.push_str(&format!(",{v:.5}"));
+    }
+    row
 }

@@ -10,6 +10,8 @@
 //! - [`update`]: `Learner::update`, the one update used in-process and distributed.
 //! - [`trainer`], [`eval`], [`plot`]: the in-process trainer, held-out evaluation,
 //!   learning-curve PNGs.
+//! - [`recorder`]: a run dir's CSVs, evaluations, checkpoints and final evaluation.
+//! - [`study`], [`report`]: grids of runs as child processes; their figures and page.
 //! - [`service`], [`auth`], [`metrics`]: the gRPC service, token check, Prometheus.
 //! - [`distributed`], [`checkpoint`]: the networked learner (service +
 //!   trainer thread + signals) and its atomic full-state checkpoints.
@@ -28,7 +30,10 @@ pub mod losses;
 pub mod metrics;
 pub mod optim;
 pub mod plot;
+pub mod recorder;
+pub mod report;
 pub mod service;
+pub mod study;
 pub mod trainer;
 pub mod update;
 

@@ -9,10 +9,11 @@ use anyhow::{Context, Result};
 use crate::config::TrainConfig;
 use crate::trainer::CurvePoint;
 
-const W: usize = 900;
+const W: usize = 1100;
 const H: usize = 520;
 const LEFT: usize = 70;
-const RIGHT: usize = 30;
+/// The legend lives in the right margin, outside the data.
+const RIGHT: usize = 250;
 const TOP: usize = 50;
 const BOTTOM: usize = 60;
 
@@ -62,6 +63,10 @@ fn glyph(c: char) -> [u8; 7] {
         ')' => [8, 4, 2, 2, 2, 4, 8],
         '/' => [1, 1, 2, 4, 8, 16, 16],
         ',' => [0, 0, 0, 0, 12, 4, 8],
+        '_' => [0, 0, 0, 0, 0, 0, 31],
+        '+' => [0, 4, 4, 31, 4, 4, 0],
+        '=' => [0, 0, 31, 0, 31, 0, 0],
+        '%' => [24, 25, 2, 4, 8, 19, 3],
         _ => [0; 7],
     }
 }
@@ -75,6 +80,17 @@ impl Canvas {
         if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
             let i = (y as usize * W + x as usize) * 3;
             self.px[i..i + 3].copy_from_slice(&rgb);
+        }
+    }
+
+    /// Mixes `rgb` into the pixel with weight `alpha`.
+    fn blend(&mut self, x: i64, y: i64, rgb: [u8; 3], alpha: f64) {
+        if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
+            let i = (y as usize * W + x as usize) * 3;
+            for (k, &c) in rgb.iter().enumerate() {
+                let old = f64::from(self.px[i + k]);
+                self.px[i + k] = (old + (f64::from(c) - old) * alpha).round() as u8;
+            }
         }
     }
 
@@ -130,7 +146,23 @@ pub struct Series<'a> {
     pub rgb: [u8; 3],
     /// Points.
     pub points: Vec<(f64, f64)>,
+    /// A shaded band (x, low, high) around the line (empty: none).
+    pub band: Vec<(f64, f64, f64)>,
 }
+
+/// Distinct line colours for up to 10 series (then they repeat).
+pub const PALETTE: [[u8; 3]; 10] = [
+    [220, 60, 40],
+    [70, 110, 200],
+    [40, 160, 80],
+    [150, 80, 190],
+    [230, 150, 30],
+    [30, 170, 180],
+    [120, 120, 120],
+    [200, 80, 150],
+    [140, 110, 60],
+    [20, 20, 20],
+];
 
 /// Draws `series` (y in [0, 1]) against x into a PNG at `out`.
 pub fn line_chart(
@@ -147,6 +179,32 @@ pub fn line_chart(
         .iter()
         .flat_map(|s| s.points.iter().map(|p| p.0))
         .fold(1.0f64, f64::max);
+    // Bands first, blended, so every line stays visible on top.
+    {
+        let (pw, ph) = ((W - LEFT - RIGHT) as f64, (H - TOP - BOTTOM) as f64);
+        for s in series {
+            for w in s.band.windows(2) {
+                let (x0, x1) = (
+                    LEFT as f64 + w[0].0 / x_max * pw,
+                    LEFT as f64 + w[1].0 / x_max * pw,
+                );
+                for px in x0 as i64..=(x1 as i64) {
+                    let t = if x1 > x0 {
+                        (px as f64 - x0) / (x1 - x0)
+                    } else {
+                        0.0
+                    };
+                    let lo = w[0].1 + (w[1].1 - w[0].1) * t;
+                    let hi = w[0].2 + (w[1].2 - w[0].2) * t;
+                    let y_hi = TOP as f64 + (1.0 - hi.clamp(0.0, 1.0)) * ph;
+                    let y_lo = TOP as f64 + (1.0 - lo.clamp(0.0, 1.0)) * ph;
+                    for py in y_hi as i64..=(y_lo as i64) {
+                        c.blend(px, py, s.rgb, 0.18);
+                    }
+                }
+            }
+        }
+    }
     let (pw, ph) = ((W - LEFT - RIGHT) as f64, (H - TOP - BOTTOM) as f64);
     let to_px = |x: f64, y: f64| {
         (
@@ -209,7 +267,7 @@ pub fn line_chart(
             let (x, y) = to_px(s.points[0].0, s.points[0].1);
             c.line((x - 3.0, y), (x + 3.0, y), s.rgb, 5);
         }
-        let lx = (W - RIGHT - 150) as i64;
+        let lx = (W - RIGHT + 16) as i64;
         let ly = TOP as i64 + 10 + k as i64 * 22;
         c.line(
             (lx as f64, ly as f64 + 7.0),
@@ -249,11 +307,13 @@ pub fn learning_curve(curve: &[CurvePoint], cfg: &TrainConfig, out: &Path) -> Re
             name: "EPISODE 1",
             rgb: [70, 110, 200],
             points: pick(0),
+            band: Vec::new(),
         },
         Series {
             name: &last_name,
             rgb: [220, 60, 40],
             points: pick(n - 1),
+            band: Vec::new(),
         },
     ];
     let title = format!(
@@ -261,5 +321,5 @@ pub fn learning_curve(curve: &[CurvePoint], cfg: &TrainConfig, out: &Path) -> Re
         cfg.run.variant,
         cfg.run.env_id.trim_start_matches("MiniGrid-")
     );
-    line_chart(&title, "FRAMES", "RETURN (HELD-OUT)", &series, out)
+    line_chart(&title, "FRAMES", "RETURN (HELD-OUT, GREEDY)", &series, out)
 }

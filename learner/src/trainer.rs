@@ -1,8 +1,9 @@
 //! The in-process trainer (no network): N env slots step tasks with the
 //! current weights, every `tasks_per_update` complete tasks make one update,
-//! repeat; with periodic evaluation on held-out seeds, a metrics CSV and a
-//! learning-curve PNG in the run dir. The distributed learner runs exactly
-//! the same `Learner::update`.
+//! repeat; the run dir's bookkeeping (CSVs, evaluations, checkpoints, the
+//! final evaluation, the curve) is the [`RunRecorder`]'s, shared with the
+//! distributed learner, so in-process runs checkpoint and `--resume` too.
+//! The distributed learner runs exactly the same `Learner::update`.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -14,19 +15,23 @@ use common::rollout::TaskTrajectory;
 use common::sampler::{Sampler, SeedStream, TaskSummary};
 use tch::Device;
 
+use crate::checkpoint;
 use crate::config::TrainConfig;
-use crate::eval::{evaluate, EvalResult};
+use crate::eval::{EvalPair, EvalResult};
+use crate::recorder::{CheckpointPolicy, RunRecorder};
 use crate::update::{Learner, UpdateStats};
 
-/// One row of the learning curve.
+/// One held-out evaluation of the learning curve.
 #[derive(Clone, Debug)]
 pub struct CurvePoint {
     /// Frames consumed.
     pub frames: u64,
     /// Updates done.
     pub updates: u64,
-    /// Held-out evaluation (per-episode returns and success).
+    /// Greedy actions (per-episode returns, success, lengths).
     pub eval: EvalResult,
+    /// Sampled actions, on the same tasks.
+    pub sampled: EvalResult,
 }
 
 /// What a finished run reports.
@@ -38,6 +43,8 @@ pub struct TrainSummary {
     pub updates: u64,
     /// Evaluations, in order.
     pub curve: Vec<CurvePoint>,
+    /// The final evaluation (when the budget was reached).
+    pub final_eval: Option<EvalPair>,
     /// Wall-clock seconds.
     pub seconds: f64,
 }
@@ -103,6 +110,7 @@ pub fn csv_header() -> String {
         "frames",
         "updates",
         "fps",
+        "wall_s",
         "train_return_ep1",
         "train_return_ep4",
         "eval_return_ep1",
@@ -129,104 +137,141 @@ pub fn diagnostic_values(stats: &UpdateStats) -> Vec<(&'static str, f64)> {
         .collect()
 }
 
+/// How an in-process run starts and checkpoints.
+#[derive(Clone, Debug)]
+pub struct InProcessOptions {
+    /// Continue from the newest checkpoint of the run dir (fresh if none).
+    pub resume: bool,
+    /// Checkpoint schedule.
+    pub checkpoints: CheckpointPolicy,
+}
+
+impl Default for InProcessOptions {
+    fn default() -> Self {
+        InProcessOptions {
+            resume: false,
+            checkpoints: CheckpointPolicy { every: 10, keep: 3 },
+        }
+    }
+}
+
 /// Trains `cfg` in this process, writing into `run_dir` (created). `log`
-/// receives one progress line per update.
+/// receives one progress line per update. With `opts.resume` it continues
+/// from the newest checkpoint: the training seeds go on where they stopped
+/// (each update consumes `tasks_per_update` of them), the CSVs are appended.
 pub fn train_in_process(
     cfg: TrainConfig,
     run_dir: &Path,
     device: Device,
+    opts: &InProcessOptions,
     mut log: impl FnMut(&str),
 ) -> Result<TrainSummary> {
-    std::fs::create_dir_all(run_dir)
-        .with_context(|| format!("creating run dir {}", run_dir.display()))?;
-    std::fs::write(run_dir.join("config.toml"), cfg.to_toml())
-        .context("writing the resolved config")?;
     let spec = lookup(&cfg.run.env_id)?;
     let mut learner = Learner::new(cfg.clone(), device)?;
+    let mut run_id = format!("{}-{}-in-process", cfg.run.variant, cfg.run.env_id);
+    if opts.resume {
+        if let Some(dir) = checkpoint::latest(run_dir) {
+            let meta = checkpoint::load(&dir, &mut learner)
+                .with_context(|| format!("resuming from {}", dir.display()))?;
+            run_id = meta.run_id;
+            log(&format!(
+                "resumed from {} (update {}, {} frames)",
+                dir.display(),
+                meta.updates,
+                meta.frames
+            ));
+        }
+    }
+    let mut recorder = RunRecorder::open(
+        &cfg,
+        run_dir,
+        device,
+        &learner,
+        &run_id,
+        opts.checkpoints.clone(),
+    )?;
+    let per_update = cfg.sampler.tasks_per_update as u64;
     let mut sampler = Sampler::new(
         &learner.agent.model,
         spec,
         cfg.run.episodes_per_task,
         cfg.sampler.num_envs,
-        SeedStream::training(0, 1),
+        SeedStream {
+            next: learner.updates * per_update,
+            stride: 1,
+        },
         device,
     );
     sampler.newness_k = cfg.sampler.newness_k;
-    let csv_path = run_dir.join("metrics.csv");
-    let mut csv = std::fs::File::create(&csv_path)
-        .with_context(|| format!("creating {}", csv_path.display()))?;
-    writeln!(csv, "{}", csv_header())?;
     let start = Instant::now();
-    let mut curve = Vec::new();
     let episodes = cfg.run.episodes_per_task;
-    let mut last_eval: Option<EvalResult> = None;
     while learner.frames < cfg.run.total_frames {
         let mut tasks = Vec::with_capacity(cfg.sampler.tasks_per_update);
         let version = learner.version();
-        sampler.run_round(
+        let played = sampler.run_round(
             &learner.agent.model,
             version,
             cfg.sampler.tasks_per_update,
             |t| tasks.push(t),
-        )?;
+        );
+        if let Err(err) = played {
+            return Err(post_mortem(&learner, run_dir, err.into()));
+        }
         let train_returns = train_returns(&tasks, episodes);
         let stats = learner.update(&tasks);
         if let Err(err) = learner.health() {
             // Skipped steps leave the weights as they were: those are the
             // last good ones (unless the weights themselves went bad).
             if matches!(err, crate::update::LearnerError::NonFinite { .. }) {
-                learner
-                    .agent
-                    .save(&run_dir.join("last-good"))
-                    .context("saving the last good weights")?;
+                recorder.checkpoint(&learner)?;
             }
             return Err(err).context("training stopped");
         }
-        let secs = start.elapsed().as_secs_f64();
-        let fps = learner.frames as f64 / secs.max(1e-9);
-        evaluate_if_due(&cfg, &learner, spec, device, &mut curve, &mut last_eval)?;
-        write_csv_row(
-            &mut csv,
-            learner.frames,
-            learner.updates,
-            fps,
-            &train_returns,
-            last_eval.as_ref(),
-            &stats,
-        )?;
-        let s = |k: &str| stats.get(k).copied().unwrap_or(f64::NAN);
+        if let Err(err) = recorder.record(&learner, &train_returns, &stats) {
+            return Err(post_mortem(&learner, run_dir, err));
+        }
         let er = |k: usize| {
-            last_eval
-                .as_ref()
+            recorder
+                .headline()
                 .and_then(|e| e.returns.get(k).copied())
                 .unwrap_or(f64::NAN)
         };
-        csv.flush()?;
         log(&format!(
-            "update {:>5}  frames {:>9}  {:>7.0} fps  train ep1 {:.3} ep{} {:.3}  eval ep{} {:.3}  loss {:.4}",
+            "update {:>5}  frames {:>9}  {:>7.0} fps  train ep1 {:.3} ep{} {:.3}  eval ep1 {:.3} ep{} {:.3}  loss {:.4}",
             learner.updates,
             learner.frames,
-            fps,
+            recorder.fps(&learner),
             train_returns.first().copied().unwrap_or(0.0),
             episodes,
             train_returns.last().copied().unwrap_or(0.0),
+            er(0),
             episodes,
             er(episodes - 1),
-            s("losses/total"),
+            stats.get("losses/total").copied().unwrap_or(f64::NAN),
         ));
     }
-    learner
-        .agent
-        .save(&run_dir.join("final"))
-        .context("saving final weights")?;
-    crate::plot::learning_curve(&curve, &cfg, &run_dir.join("learning_curve.png"))
-        .context("drawing the learning curve")?;
+    let final_eval = recorder.finish(&learner)?;
     Ok(TrainSummary {
         frames: learner.frames,
         updates: learner.updates,
-        curve,
+        curve: recorder.curve().to_vec(),
+        final_eval,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// Keeps the weights that failed to act (`RUN_DIR/failed/`, for a
+/// post-mortem: evaluation seeds are deterministic) and returns `err`.
+fn post_mortem(learner: &Learner, run_dir: &Path, err: anyhow::Error) -> anyhow::Error {
+    let dir = run_dir.join("failed");
+    match learner.agent.save(&dir) {
+        Ok(()) => err.context(format!(
+            "the weights of update {} are kept in {}",
+            learner.updates,
+            dir.display()
+        )),
+        Err(e) => err.context(format!("could not keep the failing weights: {e}")),
+    }
 }
 
 /// Mean extrinsic return of each episode over `tasks` (`episodes` long).
@@ -242,11 +287,13 @@ pub fn train_returns(tasks: &[TaskTrajectory], episodes: usize) -> Vec<f64> {
 
 /// Writes one `metrics.csv` row (columns of [`csv_header`]); evaluation
 /// columns are NaN before the first evaluation.
+#[allow(clippy::too_many_arguments)]
 pub fn write_csv_row(
     csv: &mut impl Write,
     frames: u64,
     updates: u64,
     fps: f64,
+    wall: f64,
     train_returns: &[f64],
     eval: Option<&EvalResult>,
     stats: &UpdateStats,
@@ -257,10 +304,11 @@ pub fn write_csv_row(
     };
     let last = train_returns.len().max(1) - 1;
     let mut row = format!(
-        "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4}",
+        "{},{},{:.1},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4}",
         frames,
         updates,
         fps,
+        wall,
         train_returns.first().copied().unwrap_or(0.0),
         train_returns.last().copied().unwrap_or(0.0),
         er(0),
@@ -277,40 +325,6 @@ pub fn write_csv_row(
         row.push_str(&format!(",{v:.6e}"));
     }
     writeln!(csv, "{row}")
-}
-
-/// Evaluates on held-out seeds when the schedule says so (every
-/// `eval.every_updates` updates, and at the end of the budget), recording the
-/// result in `curve` and `last_eval`; returns it when one ran.
-pub fn evaluate_if_due(
-    cfg: &TrainConfig,
-    learner: &Learner,
-    spec: common::minigrid::EnvSpec,
-    device: Device,
-    curve: &mut Vec<CurvePoint>,
-    last_eval: &mut Option<EvalResult>,
-) -> Result<Option<EvalResult>, common::sampler::SampleError> {
-    let due = (cfg.eval.every_updates > 0 && learner.updates % cfg.eval.every_updates as u64 == 0)
-        || learner.frames >= cfg.run.total_frames;
-    if !due {
-        return Ok(None);
-    }
-    let e = evaluate(
-        &learner.agent.model,
-        spec,
-        cfg.run.episodes_per_task,
-        cfg.eval.tasks,
-        cfg.eval.greedy,
-        learner.updates * 1000,
-        device,
-    )?;
-    curve.push(CurvePoint {
-        frames: learner.frames,
-        updates: learner.updates,
-        eval: e.clone(),
-    });
-    *last_eval = Some(e.clone());
-    Ok(Some(e))
 }
 
 /// The default run dir for a variant and env.

@@ -1122,22 +1122,7 @@ mod tests {
     }
 
     fn collect(learner: &Learner, n: usize) -> Vec<TaskTrajectory> {
-        let spec = lookup(&learner.cfg.run.env_id).expect("env");
-        let mut sampler = Sampler::new(
-            &learner.agent.model,
-            spec,
-            learner.cfg.run.episodes_per_task,
-            n,
-            SeedStream::training(0, 1),
-            Device::Cpu,
-        );
-        let mut tasks = Vec::new();
-        sampler
-            .run_round(&learner.agent.model, learner.version(), n, |t| {
-                tasks.push(t)
-            })
-            .expect("round");
-        tasks
+        collect_episodes(learner, n, learner.cfg.run.episodes_per_task)
     }
 
     #[test]
@@ -1220,6 +1205,8 @@ mod tests {
         );
     }
 
+    /// `n` tasks of `episodes` episodes acted by the current weights (seeds
+    /// move on with every update).
     fn collect_episodes(learner: &Learner, n: usize, episodes: usize) -> Vec<TaskTrajectory> {
         let spec = lookup(&learner.cfg.run.env_id).expect("env");
         let mut sampler = Sampler::new(

@@ -539,3 +539,118 @@ fn the_full_bimrl_model_trains_across_the_wire() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A tiny study of 2 runs: interrupted with SIGTERM once both have a
+/// checkpoint, started again (they resume, finish, and their CSVs hold one
+/// row per update), started a third time (nothing left to run), reported.
+#[test]
+fn a_study_survives_interruption_resumes_and_reports() {
+    let _turn = serial();
+    let dir = scratch("study");
+    let spec = dir.join("study.toml");
+    std::fs::write(
+        &spec,
+        "name = \"tiny\"\nout_dir = \"runs\"\nframes = 6000\neval_tasks = 2\nfinal_tasks = 4\n\
+         eval_every_updates = 1\ncheckpoint_every = 1\n\
+         [[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\nseeds = [1, 2]\n\
+         [overrides.sampler]\nnum_envs = 4\ntasks_per_update = 4\n\
+         [overrides.ppo]\nminibatches = 1\nepochs = 1\n",
+    )
+    .expect("spec");
+    let run_dir = |seed: u32| dir.join(format!("runs/MiniGrid-Empty-5x5-v0/rl2/seed-{seed}"));
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut a = vec!["study".to_owned(), spec.display().to_string()];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let mut first = Proc::spawn(
+        &binaries().0,
+        &args(&["--jobs", "2", "--table-every", "1"]),
+        &dir.join("study-1.log"),
+        "study-1",
+    );
+    first.wait_line("study \"tiny\": 2 runs (0 done)", Duration::from_secs(30));
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !(1..=2).all(|s| run_dir(s).join("ckpt-1/meta.json").is_file()) {
+        assert!(Instant::now() < deadline, "no checkpoints within 300 s");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    first.signal("-TERM");
+    let status = first.wait_exit(Duration::from_secs(60));
+    assert!(!status.success(), "an interrupted study reports it");
+    for s in 1..=2 {
+        assert!(
+            !run_dir(s).join("train.lock").exists(),
+            "seed {s}: lock left"
+        );
+        assert!(
+            !run_dir(s).join("final_eval.csv").exists(),
+            "seed {s} finished too early"
+        );
+    }
+    let mut second = Proc::spawn(
+        &binaries().0,
+        &args(&["--table-every", "5"]),
+        &dir.join("study-2.log"),
+        "study-2",
+    );
+    let status = second.wait_exit(Duration::from_secs(600));
+    assert!(status.success(), "the resumed study finishes");
+    for s in 1..=2 {
+        let d = run_dir(s);
+        assert!(d.join("final_eval.csv").is_file(), "seed {s} not done");
+        let log = std::fs::read_to_string(d.join("train.log")).expect("log");
+        assert!(
+            log.contains("resumed from"),
+            "seed {s} did not resume:\n{log}"
+        );
+        let csv = std::fs::read_to_string(d.join("metrics.csv")).expect("metrics");
+        let updates: Vec<u64> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(1).expect("updates").parse().expect("int"))
+            .collect();
+        let want: Vec<u64> = (1..=updates.len() as u64).collect();
+        assert_eq!(updates, want, "seed {s}: one row per update");
+        let cfg = std::fs::read_to_string(d.join("config.toml")).expect("config");
+        assert!(cfg.contains(&format!("seed = {s}")), "seed {s}: {cfg}");
+    }
+    let mut third = Proc::spawn(
+        &binaries().0,
+        &args(&[]),
+        &dir.join("study-3.log"),
+        "study-3",
+    );
+    third.wait_line("study \"tiny\": 2 runs (2 done)", Duration::from_secs(30));
+    assert!(third.wait_exit(Duration::from_secs(30)).success());
+    let page = dir.join("results.md");
+    let mut report = Proc::spawn(
+        &binaries().0,
+        &[
+            "report".to_owned(),
+            spec.display().to_string(),
+            "--page".to_owned(),
+            page.display().to_string(),
+        ],
+        &dir.join("report.log"),
+        "report",
+    );
+    assert!(report.wait_exit(Duration::from_secs(60)).success());
+    let md = std::fs::read_to_string(&page).expect("page");
+    assert!(md.contains("| rl2 | 2 (2) | 4 |"), "{md}");
+    assert!(dir.join("runs/empty-5x5-v0-methods.png").is_file());
+    assert!(dir.join("runs/empty-5x5-v0-adaptation.png").is_file());
+    // A bad spec is refused before anything starts, naming the field.
+    std::fs::write(&spec, "name = \"x\"\nout_dir = \"r2\"\nframes = 10\n[[group]]\ntasks = [\"MiniGrid-Nope-v0\"]\nvariants = [\"rl2\"]\nseeds = [1]\n").expect("spec");
+    let mut bad = Proc::spawn(
+        &binaries().0,
+        &args(&[]),
+        &dir.join("study-bad.log"),
+        "study-bad",
+    );
+    assert!(!bad.wait_exit(Duration::from_secs(30)).success());
+    let err = std::fs::read_to_string(dir.join("study-bad.log")).expect("log");
+    assert!(err.contains("group[0].tasks[0]"), "{err}");
+    assert!(!dir.join("r2").exists(), "nothing started");
+    std::fs::remove_dir_all(&dir).ok();
+}

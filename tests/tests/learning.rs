@@ -15,8 +15,10 @@ fn bimrl_learns_empty_5x5_in_process() {
     let cfg = TrainConfig::resolve("bimrl", Some(&text)).expect("config");
     let dir = std::env::temp_dir().join(format!("bimrl-learning-{}", std::process::id()));
     let summary =
-        learner::trainer::train_in_process(cfg, &dir, Device::Cpu, |line| eprintln!("{line}"))
-            .expect("training runs");
+        learner::trainer::train_in_process(cfg, &dir, Device::Cpu, &Default::default(), |line| {
+            eprintln!("{line}")
+        })
+        .expect("training runs");
     let best = summary
         .curve
         .iter()

@@ -76,6 +76,7 @@ pub struct BrimCell {
     input_value: i64,
     comm_heads: i64,
     comm_dim: i64,
+    bounded: bool,
 }
 
 impl BrimCell {
@@ -91,6 +92,7 @@ impl BrimCell {
             comm_out: GroupLinear::new(&path / "comm_out", u, cfg.comm_heads * cfg.comm_dim, h),
             units: u,
             hidden: h,
+            bounded: cfg.bounded_state,
             top_k: cfg.top_k,
             input_key: cfg.input_key,
             input_value: cfg.input_value,
@@ -181,6 +183,8 @@ pub struct FusedLevels {
     comm_heads: i64,
     comm_dim: i64,
     n_off: i64,
+    /// Squash active units' new states with tanh (`BrimConfig::bounded_state`).
+    bounded: bool,
     /// `[L·U, key, H]`, pre-scaled by 1/√key.
     query: Tensor,
     /// `[L·U, 3H, value]`, `[L·U, 3H, H]`, `[L·U, 3H, 1]`, `[L·U, 3H, 1]`.
@@ -270,6 +274,7 @@ impl FusedLevels {
             comm_heads: heads,
             comm_dim: d,
             n_off: u - first.top_k,
+            bounded: first.bounded,
             query,
             w_ih: cat_t(&|c| &c.gru.w_ih),
             w_hh: cat_t(&|c| &c.gru.w_hh),
@@ -343,7 +348,13 @@ impl FusedLevels {
             .reshape([l * u, heads * d, n]);
         // Active units take the GRU update plus the communication; inactive
         // ones keep their state exactly (mask is 0/1).
-        let hidden = h + &mask * (h_new - h + self.comm_out.bmm(&comm));
+        let updated = h_new + self.comm_out.bmm(&comm);
+        let updated = if self.bounded {
+            updated.tanh()
+        } else {
+            updated
+        };
+        let hidden = h + &mask * (updated - h);
         BrimStep { hidden, active }
     }
 }
@@ -435,7 +446,8 @@ mod tests {
             .matmul(&qkv.get(2))
             .permute([2, 0, 1, 3])
             .reshape([c.units, n, heads * d]);
-        let h_comm = &h_new + c.comm_out.forward(&comm) * &mask;
+        let h_comm = &h_new + c.comm_out.forward(&comm);
+        let h_comm = if c.bounded { h_comm.tanh() } else { h_comm };
         (&mask * h_comm + (1.0 - &mask) * h, active)
     }
 
@@ -449,8 +461,17 @@ mod tests {
 
     #[test]
     fn fused_step_equals_each_level_stepped_alone() {
-        for preset in ["bimrl", "bimrl-no-value-pred", "bimrl-no-memory"] {
-            let agent = Agent::new(&ModelConfig::preset(preset, 8).expect("preset"), CPU, 3);
+        for (preset, bounded) in [
+            ("bimrl", true),
+            ("bimrl", false),
+            ("bimrl-no-value-pred", true),
+            ("bimrl-no-memory", true),
+        ] {
+            let mut cfg = ModelConfig::preset(preset, 8).expect("preset");
+            if let Some(b) = cfg.brim.as_mut() {
+                b.bounded_state = bounded;
+            }
+            let agent = Agent::new(&cfg, CPU, 3);
             let lv = levels(&agent);
             let n = 5;
             tch::manual_seed(1);
@@ -484,6 +505,39 @@ mod tests {
                     got_active.equal(&active),
                     "{preset} level {i}: gating differs"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn bounded_unit_states_stay_in_the_gru_range_over_long_sequences() {
+        // Large inputs and states: the communication residual alone would
+        // let the carried GRU state leave [-1, 1]; squashed, it never does.
+        for bounded in [true, false] {
+            let mut cfg = ModelConfig::bimrl(8);
+            if let Some(b) = cfg.brim.as_mut() {
+                b.bounded_state = bounded;
+            }
+            let agent = Agent::new(&cfg, CPU, 0);
+            let lv = levels(&agent);
+            let n = 4;
+            let mut fused = tch::no_grad(|| FusedLevels::new(&lv, n, CPU));
+            // A strong communication (whatever the random init drew): the
+            // residual then surely pushes an unbounded state out of range.
+            fused.comm_out = &fused.comm_out * 10.0;
+            let kv = lv[0].cell.input_key + lv[0].cell.input_value;
+            let mut h = Tensor::zeros([12, 8, n], (Kind::Float, CPU));
+            let mut largest = 0f64;
+            for t in 0..300 {
+                let x_kv = Tensor::ones([3, kv, n], (Kind::Float, CPU)) * (t % 7) as f64;
+                h = tch::no_grad(|| fused.step(&x_kv, &h).hidden);
+                largest = largest.max(h.abs().max().double_value(&[]));
+            }
+            if bounded {
+                assert!(largest <= 1.0, "bounded state reached {largest}");
+            } else {
+                // The inputs do exercise the residual: unbounded, it leaves the range.
+                assert!(largest > 1.0, "unbounded state stayed at {largest}");
             }
         }
     }

@@ -89,6 +89,12 @@ pub struct BrimConfig {
     pub value_predictor_out: i64,
     /// Output size of the controller (`o3`, also the memory value).
     pub controller_out: i64,
+    /// Squash each active unit's new state (GRU update + communication
+    /// residual) with tanh. With GRU units the residual accumulates in the
+    /// carried state (LSTM-RIMs carry the cell state, which never sees it),
+    /// and unbounded it diverged to inf within one 320-step task after ~1.1M
+    /// frames on MultiRoom-N4-S5. `false` is the authors' unbounded residual.
+    pub bounded_state: bool,
 }
 
 /// Episodic + Hebbian memory.
@@ -243,6 +249,7 @@ impl ModelConfig {
                 world_model_out: 8,
                 value_predictor_out: 16,
                 controller_out: 16,
+                bounded_state: true,
             }),
             memory: Some(MemoryConfig {
                 state_key: 32,

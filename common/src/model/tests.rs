@@ -504,80 +504,43 @@ fn consolidation_uses_the_raw_meta_parameters_and_normalised_keys_and_values() {
     assert!(off < 1e-3 * moved, "W off by {off} (moved {moved})");
 }
 
-/// Per slot: previous action, reward, episode start, task start.
-type Prev = (i64, f32, f32, f32);
-
 /// Plays one task per seed on `env_id` with the untrained model (every slot
 /// of one batch) and returns the largest |W| seen after any consolidation.
 fn largest_hebbian_weight(env_id: &str, seeds: u64) -> f64 {
-    use crate::minigrid::{lookup, Action, MetaTask};
+    use crate::minigrid::{lookup, Action};
+    use crate::sampler::Lockstep;
     let spec = lookup(env_id).expect("env");
     let cfg = ModelConfig::preset("bimrl", i64::from(spec.max_steps)).expect("bimrl");
     let agent = Agent::new(&cfg, CPU, 9);
-    let n = seeds as usize;
-    let mut tasks: Vec<MetaTask> = (0..seeds)
-        .map(|s| {
-            let mut t = MetaTask::new(spec, 4);
-            t.reset_task(1000 + s);
-            t
-        })
-        .collect();
-    let mut state = agent.model.initial_state(n as i64, CPU);
-    let mut prev: Vec<Prev> = vec![(0, 0.0, 1.0, 1.0); n];
+    let seeds: Vec<u64> = (1000..1000 + seeds).collect();
+    let mut play = Lockstep::new(spec, 4, &seeds);
+    let mut state = agent.model.initial_state(seeds.len() as i64, CPU);
     // Uniformly random play from a local stream: diverse keys, and no draw
     // from libtorch's shared generator (tests run in parallel).
     let mut rng = crate::minigrid::splitmix::SplitMix64::for_seed(5);
-    let mut views: Vec<[u8; 147]> = tasks.iter().map(|t| t.observation().image).collect();
     let mut largest = 0f64;
     let mut consolidations = 0;
-    while tasks.iter().any(|t| !t.is_finished()) {
-        let images: Vec<f32> = views.iter().flatten().map(|&v| f32::from(v)).collect();
-        let col = |f: &dyn Fn(&Prev) -> f32| {
-            Tensor::from_slice(&prev.iter().map(f).collect::<Vec<f32>>()).view([1, n as i64])
-        };
-        let x = SequenceInputs {
-            images: Tensor::from_slice(&images).view([1, n as i64, 147]),
-            prev_actions: col(&|p| p.0 as f32).to_kind(Kind::Int64),
-            rewards: col(&|p| p.1),
-            episode_start: col(&|p| p.2),
-            task_start: col(&|p| p.3),
-            latent_noise: Tensor::zeros([1, n as i64, 8], (Kind::Float, CPU)),
-        };
-        let ended: Vec<bool> = prev.iter().map(|p| p.2 == 1.0 && p.3 == 0.0).collect();
-        agent.model.act(&mut state, &x, true).expect("act");
-        if ended.iter().any(|&e| e) {
-            // This step consolidated the episodes that just ended.
-            let w = &state.memory.as_ref().expect("memory").hebb;
-            for (i, _) in ended.iter().enumerate().filter(|(_, &e)| e) {
-                largest = largest.max(w.get(i as i64).abs().max().double_value(&[]));
-                consolidations += 1;
-            }
+    while !play.finished() {
+        let ended = play.episode_boundaries();
+        agent
+            .model
+            .act(&mut state, &play.inputs(cfg.encoder.latent, CPU), true)
+            .expect("act");
+        // This step consolidated the episodes that just ended.
+        let w = &state.memory.as_ref().expect("memory").hebb;
+        for (i, _) in ended.iter().enumerate().filter(|(_, &e)| e) {
+            largest = largest.max(w.get(i as i64).abs().max().double_value(&[]));
+            consolidations += 1;
         }
-        let actions: Vec<i64> = (0..n).map(|_| (rng.next_u64() % 7) as i64).collect();
-        for (i, task) in tasks.iter_mut().enumerate() {
-            if task.is_finished() {
-                // Finished slots keep stepping their last view; nothing is consolidated.
-                prev[i] = (0, 0.0, 0.0, 0.0);
-                continue;
-            }
-            let step = task.step(Action::from_index(actions[i] as usize).expect("action"));
-            views[i] = if step.episode_end {
-                task.terminal_observation().image
-            } else {
-                task.observation().image
-            };
-            prev[i] = if step.task_end {
-                // The slot idles from here on as a fresh (empty) task.
-                (0, 0.0, 1.0, 1.0)
-            } else {
-                let end = f32::from(u8::from(step.episode_end));
-                (actions[i], step.reward as f32, end, 0.0)
-            };
-        }
+        let actions: Vec<Action> = seeds
+            .iter()
+            .map(|_| Action::from_index((rng.next_u64() % 7) as usize).expect("action"))
+            .collect();
+        play.step(&actions);
     }
     assert_eq!(
         consolidations,
-        3 * n,
+        3 * seeds.len(),
         "{env_id}: three consolidations per task"
     );
     largest

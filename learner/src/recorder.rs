@@ -1,0 +1,429 @@
+//! What a training run leaves in its run dir, for both trainers (in-process
+//! and distributed): `metrics.csv` (one row per update), `eval.csv` (one row
+//! per held-out evaluation and action mode), periodic checkpoints, and at the
+//! end of the budget the final evaluation (`final_eval.csv`, the same
+//! held-out tasks for every run, so runs compare task for task), the final
+//! weights and the learning-curve PNG. A resumed run appends to its CSVs and
+//! rebuilds its curve from `eval.csv`.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use common::minigrid::{lookup, EnvSpec};
+use tch::Device;
+
+use crate::checkpoint;
+use crate::config::TrainConfig;
+use crate::eval::{eval_csv_header, eval_csv_row, evaluate_pair, EvalPair, EvalResult};
+use crate::trainer::{csv_header, write_csv_row, CurvePoint};
+use crate::update::{Learner, UpdateStats};
+
+/// Offset (from `EVAL_SEED_BASE`) of the final evaluation's task seeds: far
+/// from the periodic evaluations' `updates × 1000`, and the same for every
+/// run, method and seed.
+pub const FINAL_EVAL_OFFSET: u64 = 1 << 40;
+
+/// The file whose presence marks a run as finished.
+pub const FINAL_EVAL_FILE: &str = "final_eval.csv";
+
+/// Checkpointing of a run.
+#[derive(Clone, Debug)]
+pub struct CheckpointPolicy {
+    /// Every this many updates (0 = only when training stops).
+    pub every: u64,
+    /// Newest checkpoints kept (≥ 1).
+    pub keep: usize,
+}
+
+/// The bookkeeping of one run (see the module doc).
+pub struct RunRecorder {
+    cfg: TrainConfig,
+    run_dir: PathBuf,
+    device: Device,
+    spec: EnvSpec,
+    run_id: String,
+    checkpoints: CheckpointPolicy,
+    csv: File,
+    eval_csv: File,
+    curve: Vec<CurvePoint>,
+    last_eval: Option<EvalPair>,
+    last_checkpoint: u64,
+    /// Wall-clock seconds of the run before this process started (restored
+    /// from the last `metrics.csv` row on resume).
+    wall_before: f64,
+    started: std::time::Instant,
+    frames_at_start: u64,
+}
+
+impl RunRecorder {
+    /// Opens the run dir for `learner` (fresh, or resumed when it has done
+    /// updates): writes `config.toml`, creates or appends to the CSVs.
+    pub fn open(
+        cfg: &TrainConfig,
+        run_dir: &Path,
+        device: Device,
+        learner: &Learner,
+        run_id: &str,
+        checkpoints: CheckpointPolicy,
+    ) -> Result<RunRecorder> {
+        std::fs::create_dir_all(run_dir)
+            .with_context(|| format!("creating run dir {}", run_dir.display()))?;
+        std::fs::write(run_dir.join("config.toml"), cfg.to_toml())
+            .context("writing the resolved config")?;
+        let resumed = learner.updates > 0;
+        let episodes = cfg.run.episodes_per_task;
+        let metrics_path = run_dir.join("metrics.csv");
+        let eval_path = run_dir.join("eval.csv");
+        let (wall_before, curve) = if resumed {
+            (
+                last_wall_clock(&metrics_path, learner.updates),
+                read_curve(&eval_path, learner.updates, episodes),
+            )
+        } else {
+            (0.0, Vec::new())
+        };
+        let csv = open_csv(&metrics_path, resumed, &csv_header(), learner.updates)?;
+        let eval_csv = open_csv(
+            &eval_path,
+            resumed,
+            &eval_csv_header(episodes),
+            learner.updates,
+        )?;
+        Ok(RunRecorder {
+            spec: lookup(&cfg.run.env_id)?,
+            cfg: cfg.clone(),
+            run_dir: run_dir.to_owned(),
+            device,
+            run_id: run_id.to_owned(),
+            checkpoints,
+            csv,
+            eval_csv,
+            last_eval: curve.last().map(|p| EvalPair {
+                greedy: p.eval.clone(),
+                sampled: p.sampled.clone(),
+            }),
+            curve,
+            last_checkpoint: learner.updates,
+            wall_before,
+            started: std::time::Instant::now(),
+            frames_at_start: learner.frames,
+        })
+    }
+
+    /// Frames per second of this process's training so far.
+    pub fn fps(&self, learner: &Learner) -> f64 {
+        (learner.frames - self.frames_at_start) as f64
+            / self.started.elapsed().as_secs_f64().max(1e-9)
+    }
+
+    /// The latest held-out evaluation (greedy and sampled).
+    pub fn last_eval(&self) -> Option<&EvalPair> {
+        self.last_eval.as_ref()
+    }
+
+    /// The headline evaluation of the progress line and `metrics.csv`
+    /// (greedy or sampled, as `eval.greedy` says).
+    pub fn headline(&self) -> Option<&EvalResult> {
+        self.last_eval.as_ref().map(|e| {
+            if self.cfg.eval.greedy {
+                &e.greedy
+            } else {
+                &e.sampled
+            }
+        })
+    }
+
+    /// The evaluations so far.
+    pub fn curve(&self) -> &[CurvePoint] {
+        &self.curve
+    }
+
+    /// After each update: evaluates when due (every `eval.every_updates`
+    /// updates and at the end of the budget), writes the `metrics.csv` row,
+    /// checkpoints when due. Returns the evaluation when one ran.
+    pub fn record(
+        &mut self,
+        learner: &Learner,
+        train_returns: &[f64],
+        stats: &UpdateStats,
+    ) -> Result<Option<EvalPair>> {
+        let e = &self.cfg.eval;
+        let due = (e.every_updates > 0 && learner.updates % e.every_updates as u64 == 0)
+            || learner.frames >= self.cfg.run.total_frames;
+        let ran = if due {
+            let pair = evaluate_pair(
+                &learner.agent.model,
+                self.spec,
+                self.cfg.run.episodes_per_task,
+                e.tasks,
+                learner.updates * 1000,
+                self.device,
+            )?;
+            for (mode, r) in [("greedy", &pair.greedy), ("sampled", &pair.sampled)] {
+                writeln!(
+                    self.eval_csv,
+                    "{}",
+                    eval_csv_row(learner.frames, learner.updates, mode, r)
+                )?;
+            }
+            self.eval_csv.flush()?;
+            self.curve.push(CurvePoint {
+                frames: learner.frames,
+                updates: learner.updates,
+                eval: pair.greedy.clone(),
+                sampled: pair.sampled.clone(),
+            });
+            self.last_eval = Some(pair.clone());
+            Some(pair)
+        } else {
+            None
+        };
+        let fps = self.fps(learner);
+        let wall = self.wall_before + self.started.elapsed().as_secs_f64();
+        let headline = self.headline().cloned();
+        write_csv_row(
+            &mut self.csv,
+            learner.frames,
+            learner.updates,
+            fps,
+            wall,
+            train_returns,
+            headline.as_ref(),
+            stats,
+        )?;
+        self.csv.flush()?;
+        if self.checkpoints.every > 0 && learner.updates % self.checkpoints.every == 0 {
+            self.checkpoint(learner)?;
+        }
+        Ok(ran)
+    }
+
+    /// Writes a checkpoint now.
+    pub fn checkpoint(&mut self, learner: &Learner) -> Result<PathBuf> {
+        let dir = checkpoint::save(learner, &self.run_id, &self.run_dir, self.checkpoints.keep)
+            .context("writing a checkpoint")?;
+        self.last_checkpoint = learner.updates;
+        tracing::info!(checkpoint = %dir.display(), updates = learner.updates, "checkpoint written");
+        Ok(dir)
+    }
+
+    /// When training stops: a checkpoint unless the newest one is current;
+    /// at the end of the budget also the final evaluation on
+    /// `eval.final_tasks` held-out tasks (greedy and sampled), written to
+    /// `final_eval.csv`, and the final weights. The learning-curve PNG in
+    /// any case. Returns the final evaluation when one ran.
+    pub fn finish(&mut self, learner: &Learner) -> Result<Option<EvalPair>> {
+        if learner.updates != self.last_checkpoint || checkpoint::latest(&self.run_dir).is_none() {
+            self.checkpoint(learner)?;
+        }
+        let mut done = None;
+        if learner.frames >= self.cfg.run.total_frames {
+            let episodes = self.cfg.run.episodes_per_task;
+            let pair = evaluate_pair(
+                &learner.agent.model,
+                self.spec,
+                episodes,
+                self.cfg.eval.final_tasks,
+                FINAL_EVAL_OFFSET,
+                self.device,
+            )?;
+            learner
+                .agent
+                .save(&self.run_dir.join("final"))
+                .context("saving final weights")?;
+            // Written last and atomically: its presence means "finished".
+            let mut text = eval_csv_header(episodes);
+            for (mode, r) in [("greedy", &pair.greedy), ("sampled", &pair.sampled)] {
+                text.push('\n');
+                text.push_str(&eval_csv_row(learner.frames, learner.updates, mode, r));
+            }
+            text.push('\n');
+            let tmp = self.run_dir.join("final_eval.tmp");
+            std::fs::write(&tmp, text).context("writing the final evaluation")?;
+            std::fs::rename(&tmp, self.run_dir.join(FINAL_EVAL_FILE))
+                .context("writing the final evaluation")?;
+            done = Some(pair);
+        }
+        if !self.curve.is_empty() {
+            crate::plot::learning_curve(
+                &self.curve,
+                &self.cfg,
+                &self.run_dir.join("learning_curve.png"),
+            )
+            .context("drawing the learning curve")?;
+        }
+        Ok(done)
+    }
+}
+
+/// Opens `path` for appending (resumed runs, dropping rows past `updates`:
+/// they belong to updates the checkpoint does not hold) or creates it with
+/// `header`.
+fn open_csv(path: &Path, resumed: bool, header: &str, updates: u64) -> Result<File> {
+    if resumed && path.is_file() {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let kept: Vec<&str> = text
+            .lines()
+            .enumerate()
+            .filter(|(i, line)| *i == 0 || row_updates(line).is_some_and(|u| u <= updates))
+            .map(|(_, line)| line)
+            .collect();
+        let mut body = kept.join("\n");
+        body.push('\n');
+        std::fs::write(path, body).with_context(|| format!("rewriting {}", path.display()))?;
+        return OpenOptions::new()
+            .append(true)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()));
+    }
+    let mut f = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    writeln!(f, "{header}")?;
+    Ok(f)
+}
+
+/// The `updates` column (the second) of a CSV row.
+fn row_updates(line: &str) -> Option<u64> {
+    line.split(',').nth(1)?.parse().ok()
+}
+
+/// The `wall_s` of the last `metrics.csv` row at or before `updates`.
+fn last_wall_clock(path: &Path, updates: u64) -> f64 {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return 0.0;
+    };
+    let mut lines = text.lines();
+    let Some(col) = lines
+        .next()
+        .and_then(|h| h.split(',').position(|c| c == "wall_s"))
+    else {
+        return 0.0;
+    };
+    lines
+        .filter(|l| row_updates(l).is_some_and(|u| u <= updates))
+        .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
+        .next_back()
+        .unwrap_or(0.0)
+}
+
+/// The evaluations of `eval.csv` up to `updates`, greedy and sampled rows
+/// paired.
+fn read_curve(path: &Path, updates: u64, episodes: usize) -> Vec<CurvePoint> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    let parse = |line: &str| -> Option<(u64, u64, String, EvalResult)> {
+        let f: Vec<&str> = line.split(',').collect();
+        let nums = |from: usize| -> Option<Vec<f64>> {
+            f.get(from..from + episodes)?
+                .iter()
+                .map(|x| x.parse().ok())
+                .collect()
+        };
+        Some((
+            f.first()?.parse().ok()?,
+            f.get(1)?.parse().ok()?,
+            (*f.get(2)?).to_owned(),
+            EvalResult {
+                tasks: f.get(3)?.parse().ok()?,
+                returns: nums(4)?,
+                success: nums(4 + episodes)?,
+                lengths: nums(4 + 2 * episodes)?,
+            },
+        ))
+    };
+    let mut curve: Vec<CurvePoint> = Vec::new();
+    for (frames, u, mode, r) in text.lines().skip(1).filter_map(parse) {
+        if u > updates {
+            continue;
+        }
+        match mode.as_str() {
+            "greedy" => curve.push(CurvePoint {
+                frames,
+                updates: u,
+                eval: r.clone(),
+                sampled: r,
+            }),
+            "sampled" => {
+                if let Some(p) = curve.last_mut().filter(|p| p.updates == u) {
+                    p.sampled = r;
+                }
+            }
+            _ => {}
+        }
+    }
+    curve
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::trainer::{train_in_process, InProcessOptions};
+
+    fn tiny(frames: u64) -> TrainConfig {
+        let text = format!(
+            "[run]\nenv_id = \"MiniGrid-Empty-5x5-v0\"\ntotal_frames = {frames}\n[sampler]\nnum_envs = 2\n\
+             tasks_per_update = 2\n[ppo]\nminibatches = 1\nepochs = 1\n[elbo]\nelbo_times = 2\ndecode_times = 2\n\
+             buffer_tasks_per_minibatch = 0\n[value_prediction]\ntimes = 2\ndecode_times = 2\n\
+             [eval]\nevery_updates = 2\ntasks = 2\nfinal_tasks = 3\n"
+        );
+        TrainConfig::resolve("bimrl", Some(&text)).expect("config")
+    }
+
+    fn column(path: &Path, name: &str) -> Vec<String> {
+        let text = std::fs::read_to_string(path).expect("csv");
+        let mut lines = text.lines();
+        let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+        let col = header.iter().position(|c| *c == name).expect("column");
+        lines
+            .map(|l| l.split(',').nth(col).expect("cell").to_owned())
+            .collect()
+    }
+
+    #[test]
+    fn an_in_process_run_resumes_from_its_newest_checkpoint_without_duplicate_rows() {
+        let dir = std::env::temp_dir().join(format!("bimrl-resume-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let opts = InProcessOptions {
+            resume: true,
+            checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+        };
+        // Empty-5x5 tasks are ≤ 400 steps: 3 updates of 2 tasks fit 1500 frames.
+        let first = train_in_process(tiny(1500), &dir, Device::Cpu, &opts, |_| {}).expect("run");
+        assert!(dir.join(FINAL_EVAL_FILE).is_file() && dir.join("final").is_dir());
+        let n = first.updates;
+        assert!(n >= 2, "{n} updates");
+        // A kill after update n − 1's checkpoint: the newest one and the
+        // final evaluation are gone, the CSVs already hold update n.
+        std::fs::remove_dir_all(checkpoint::checkpoint_dir(&dir, n)).expect("rm");
+        std::fs::remove_file(dir.join(FINAL_EVAL_FILE)).expect("rm");
+        let again = train_in_process(tiny(first.frames + 1), &dir, Device::Cpu, &opts, |_| {})
+            .expect("resumed run");
+        assert!(again.updates >= n);
+        let updates: Vec<u64> = column(&dir.join("metrics.csv"), "updates")
+            .iter()
+            .map(|u| u.parse().expect("int"))
+            .collect();
+        let want: Vec<u64> = (1..=again.updates).collect();
+        assert_eq!(updates, want, "one row per update, in order");
+        let wall: Vec<f64> = column(&dir.join("metrics.csv"), "wall_s")
+            .iter()
+            .map(|w| w.parse().expect("float"))
+            .collect();
+        assert!(
+            wall.windows(2).all(|w| w[1] >= w[0]),
+            "wall clock restarts: {wall:?}"
+        );
+        let modes = column(&dir.join("eval.csv"), "mode");
+        assert_eq!(modes.len() % 2, 0);
+        assert!(
+            modes.chunks(2).all(|c| c == ["greedy", "sampled"]),
+            "{modes:?}"
+        );
+        let final_rows = column(&dir.join(FINAL_EVAL_FILE), "tasks");
+        assert_eq!(final_rows, ["3", "3"]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

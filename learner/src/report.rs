@@ -1,0 +1,461 @@
+//! The study report (`learner report SPEC.toml`), from the runs' CSVs only
+//! (`eval.csv`, `final_eval.csv`, `metrics.csv`): per task a PNG of every
+//! method's held-out episode-4 return against frames (mean over seeds with a
+//! 95% band), the ablation PNG, an adaptation PNG (final return by episode
+//! 1–4 per method), and the results page with a table per task (mean ± 95%
+//! CI over seeds of the final evaluation, the ep-4 − ep-1 gain, frames to
+//! reach ep-4 success 0.5 and 0.9, wall-clock, frames/s) and the commit and
+//! configs of the runs. A hand-written discussion between the page's
+//! `<!-- discussion -->` markers is kept across regenerations.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+use crate::plot::{line_chart, Series, PALETTE};
+use crate::recorder::FINAL_EVAL_FILE;
+use crate::study::{short_task, StudyRun, StudySpec};
+
+/// One evaluation row (greedy or sampled) of `eval.csv` / `final_eval.csv`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalRow {
+    /// Frames at the evaluation.
+    pub frames: u64,
+    /// `greedy` or `sampled`.
+    pub mode: String,
+    /// Tasks evaluated.
+    pub tasks: usize,
+    /// Mean return per episode.
+    pub returns: Vec<f64>,
+    /// Success rate per episode.
+    pub success: Vec<f64>,
+    /// Mean length per episode.
+    pub lengths: Vec<f64>,
+}
+
+/// Parses an evaluation CSV (header `frames,updates,mode,tasks,return_ep1..`).
+pub fn read_eval_csv(path: &Path) -> Result<Vec<EvalRow>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let episodes = header.iter().filter(|c| c.starts_with("return_ep")).count();
+    let mut rows = Vec::new();
+    for (n, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let f: Vec<&str> = line.split(',').collect();
+        let bad = || anyhow::anyhow!("{}: malformed row {}", path.display(), n + 2);
+        let num =
+            |i: usize| -> Result<f64> { f.get(i).ok_or_else(bad)?.parse().map_err(|_| bad()) };
+        let nums = |from: usize| -> Result<Vec<f64>> { (from..from + episodes).map(num).collect() };
+        rows.push(EvalRow {
+            frames: num(0)? as u64,
+            mode: (*f.get(2).ok_or_else(bad)?).to_owned(),
+            tasks: num(3)? as usize,
+            returns: nums(4)?,
+            success: nums(4 + episodes)?,
+            lengths: nums(4 + 2 * episodes)?,
+        });
+    }
+    Ok(rows)
+}
+
+/// What the report reads of one run.
+#[derive(Clone, Debug)]
+pub struct RunData {
+    /// The run.
+    pub run: StudyRun,
+    /// Greedy evaluations during training, in order.
+    pub curve: Vec<EvalRow>,
+    /// The final evaluation (greedy, sampled), when finished.
+    pub final_eval: Option<(EvalRow, EvalRow)>,
+    /// Frames trained so far.
+    pub frames: u64,
+    /// Wall-clock seconds of training so far.
+    pub wall_s: f64,
+}
+
+/// Reads a run dir (absent files give an empty record: a pending run).
+pub fn read_run(run: &StudyRun, dir: &Path) -> Result<RunData> {
+    let curve = match dir.join("eval.csv") {
+        p if p.is_file() => read_eval_csv(&p)?
+            .into_iter()
+            .filter(|r| r.mode == "greedy")
+            .collect(),
+        _ => Vec::new(),
+    };
+    let final_eval = match dir.join(FINAL_EVAL_FILE) {
+        p if p.is_file() => {
+            let rows = read_eval_csv(&p)?;
+            let g = rows.iter().find(|r| r.mode == "greedy").cloned();
+            let s = rows.iter().find(|r| r.mode == "sampled").cloned();
+            g.zip(s)
+        }
+        _ => None,
+    };
+    let progress = crate::study::progress(dir);
+    Ok(RunData {
+        run: run.clone(),
+        curve,
+        final_eval,
+        frames: progress.frames,
+        wall_s: progress.wall_s,
+    })
+}
+
+/// Two-sided 95% Student-t critical value for `df` degrees of freedom.
+fn t95(df: usize) -> f64 {
+    const T: [f64; 10] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=10 => T[df - 1],
+        11..=30 => 2.1,
+        _ => 1.96,
+    }
+}
+
+/// Mean and 95% half-width over seeds (NaN half-width for one seed).
+pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len();
+    if n == 0 {
+        return (f64::NAN, f64::NAN);
+    }
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    if n < 2 {
+        return (mean, f64::NAN);
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    (mean, t95(n - 1) * (var / n as f64).sqrt())
+}
+
+/// A run's greedy episode-`k` (0-based) return at `x` frames: linear
+/// between evaluations, 0 before the first, the last one after the end.
+fn at(curve: &[EvalRow], k: usize, x: f64) -> Option<f64> {
+    let first = curve.first()?;
+    if x <= first.frames as f64 {
+        return Some(first.returns[k] * x / (first.frames as f64).max(1.0));
+    }
+    for w in curve.windows(2) {
+        let (a, b) = (w[0].frames as f64, w[1].frames as f64);
+        if x <= b {
+            let t = if b > a { (x - a) / (b - a) } else { 1.0 };
+            return Some(w[0].returns[k] + (w[1].returns[k] - w[0].returns[k]) * t);
+        }
+    }
+    curve.last().map(|r| r.returns[k])
+}
+
+/// The frames at the first evaluation where episode-4 success ≥ `level`.
+fn frames_to(curve: &[EvalRow], level: f64) -> Option<u64> {
+    curve
+        .iter()
+        .find(|r| r.success.last().is_some_and(|&s| s >= level))
+        .map(|r| r.frames)
+}
+
+/// The mean-over-seeds curve with its band, on a grid up to each seed's
+/// own progress (only x every seed has reached).
+/// A mean curve's points and its band `(x, low, high)`.
+type Band = (Vec<(f64, f64)>, Vec<(f64, f64, f64)>);
+
+fn mean_curve(runs: &[&RunData], k: usize) -> Band {
+    let reached = runs
+        .iter()
+        .map(|r| r.curve.last().map_or(0.0, |e| e.frames as f64))
+        .fold(f64::INFINITY, f64::min);
+    if !reached.is_finite() || reached <= 0.0 {
+        return (Vec::new(), Vec::new());
+    }
+    let mut line = Vec::new();
+    let mut band = Vec::new();
+    for i in 0..=60 {
+        let x = reached * i as f64 / 60.0;
+        let ys: Vec<f64> = runs.iter().filter_map(|r| at(&r.curve, k, x)).collect();
+        let (m, h) = mean_ci(&ys);
+        line.push((x, m));
+        if h.is_finite() {
+            band.push((x, m - h, m + h));
+        }
+    }
+    (line, band)
+}
+
+/// Writes the figures into `figures` (default: the study's out dir) and
+/// the page at `page`.
+pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Result<()> {
+    let spec = StudySpec::load(spec_path)?;
+    let base = spec_path.parent().unwrap_or(Path::new("."));
+    let out = base.join(&spec.out_dir);
+    let fig_dir = figures.map_or_else(|| out.clone(), Path::to_path_buf);
+    std::fs::create_dir_all(&fig_dir).with_context(|| format!("creating {}", fig_dir.display()))?;
+    let mut by_task: BTreeMap<String, BTreeMap<String, Vec<RunData>>> = BTreeMap::new();
+    for run in spec.runs() {
+        let data = read_run(&run, &run.dir(&out))?;
+        by_task
+            .entry(run.task.clone())
+            .or_default()
+            .entry(run.variant.clone())
+            .or_default()
+            .push(data);
+    }
+    let page_dir = page.parent().unwrap_or(Path::new("."));
+    let rel = |p: &Path| relative(p, page_dir);
+    let mut md = String::new();
+    let _ = writeln!(md, "# Results: {}\n", spec.name);
+    let _ = writeln!(
+        md,
+        "Generated by `learner report {}` from the runs' CSVs (`eval.csv`, `final_eval.csv`, \
+         `metrics.csv` in each run dir under `{}`). Final evaluation: the same held-out tasks \
+         for every run, greedy and sampled actions; ± is the 95% CI over seeds (Student t). \
+         \"Frames to 0.5 / 0.9\" is the first periodic evaluation with greedy episode-4 success \
+         at or above that level (mean over the seeds that reached it, and how many did).\n",
+        spec_path.display(),
+        rel(&out)
+    );
+    let _ = writeln!(
+        md,
+        "Code: commit `{}`; each run's resolved config is `config.toml` in its run dir.\n",
+        git_commit()
+    );
+    let discussion = existing_discussion(page);
+    let _ = writeln!(
+        md,
+        "## Discussion\n\n<!-- discussion -->\n{discussion}<!-- /discussion -->\n"
+    );
+    for (task, variants) in &by_task {
+        let name = short_task(task);
+        let _ = writeln!(md, "## {name}\n");
+        let main: Vec<&String> = variants
+            .keys()
+            .filter(|v| !v.starts_with("bimrl-no-"))
+            .collect();
+        let ablations: Vec<&String> = variants
+            .keys()
+            .filter(|v| v.as_str() == "bimrl" || v.starts_with("bimrl-no-"))
+            .collect();
+        for (kind, set) in [("methods", &main), ("ablations", &ablations)] {
+            if set.is_empty() || (kind == "ablations" && set.len() < 2) {
+                continue;
+            }
+            let fig = fig_dir.join(format!("{}-{kind}.png", name.to_lowercase()));
+            let names: Vec<String> = set
+                .iter()
+                .map(|v| format!("{v} (n={})", variants[*v].len()))
+                .collect();
+            let mut series = Vec::new();
+            for (i, v) in set.iter().enumerate() {
+                let runs: Vec<&RunData> = variants[*v].iter().collect();
+                let (points, band) = mean_curve(&runs, 3);
+                series.push(Series {
+                    name: &names[i],
+                    rgb: PALETTE[i % PALETTE.len()],
+                    points,
+                    band,
+                });
+            }
+            line_chart(
+                &format!("{name}: EPISODE-4 RETURN ({kind})"),
+                "FRAMES",
+                "HELD-OUT RETURN, GREEDY",
+                &series,
+                &fig,
+            )?;
+            let _ = writeln!(md, "![{name} {kind}]({})\n", rel(&fig));
+        }
+        // Adaptation: final return by episode, per method.
+        let fig = fig_dir.join(format!("{}-adaptation.png", name.to_lowercase()));
+        let names: Vec<String> = variants.keys().cloned().collect();
+        let series: Vec<Series> = names
+            .iter()
+            .enumerate()
+            .filter_map(|(i, v)| {
+                let finals: Vec<&EvalRow> = variants[v]
+                    .iter()
+                    .filter_map(|r| r.final_eval.as_ref().map(|f| &f.0))
+                    .collect();
+                let episodes = finals.first()?.returns.len();
+                let points = (0..episodes)
+                    .map(|k| {
+                        let xs: Vec<f64> = finals.iter().map(|f| f.returns[k]).collect();
+                        ((k + 1) as f64, mean_ci(&xs).0)
+                    })
+                    .collect();
+                Some(Series {
+                    name: v,
+                    rgb: PALETTE[i % PALETTE.len()],
+                    points,
+                    band: Vec::new(),
+                })
+            })
+            .collect();
+        if !series.is_empty() {
+            line_chart(
+                &format!("{name}: FINAL RETURN BY EPISODE"),
+                "EPISODE",
+                "HELD-OUT RETURN, GREEDY",
+                &series,
+                &fig,
+            )?;
+            let _ = writeln!(md, "![{name} adaptation]({})\n", rel(&fig));
+        }
+        let _ = writeln!(
+            md,
+            "| method | seeds (done) | tasks | ep-1 return | ep-4 return | ep-4 success | ep-4 − ep-1 | ep-4 return (sampled) | ep-4 success (sampled) | frames to 0.5 | frames to 0.9 | wall-clock | frames/s |"
+        );
+        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+        for (variant, runs) in variants {
+            let finals: Vec<&(EvalRow, EvalRow)> =
+                runs.iter().filter_map(|r| r.final_eval.as_ref()).collect();
+            let col = |f: &dyn Fn(&(EvalRow, EvalRow)) -> f64| {
+                let xs: Vec<f64> = finals.iter().map(|x| f(x)).collect();
+                fmt_ci(mean_ci(&xs))
+            };
+            let last = |v: &[f64]| v.last().copied().unwrap_or(f64::NAN);
+            let reach = |level: f64| {
+                let hits: Vec<f64> = runs
+                    .iter()
+                    .filter_map(|r| frames_to(&r.curve, level).map(|f| f as f64))
+                    .collect();
+                if hits.is_empty() {
+                    "not reached".to_owned()
+                } else {
+                    format!(
+                        "{:.2}M ({}/{})",
+                        hits.iter().sum::<f64>() / hits.len() as f64 / 1e6,
+                        hits.len(),
+                        runs.len()
+                    )
+                }
+            };
+            let wall: f64 = runs.iter().map(|r| r.wall_s).sum::<f64>() / runs.len().max(1) as f64;
+            let frames: f64 = runs.iter().map(|r| r.frames as f64).sum();
+            let secs: f64 = runs.iter().map(|r| r.wall_s).sum();
+            let _ = writeln!(
+                md,
+                "| {variant} | {} ({}) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {:.0} |",
+                runs.len(),
+                finals.len(),
+                finals.first().map_or(0, |f| f.0.tasks),
+                col(&|f| f.0.returns[0]),
+                col(&|f| last(&f.0.returns)),
+                col(&|f| last(&f.0.success)),
+                col(&|f| last(&f.0.returns) - f.0.returns[0]),
+                col(&|f| last(&f.1.returns)),
+                col(&|f| last(&f.1.success)),
+                reach(0.5),
+                reach(0.9),
+                wall / 60.0,
+                if secs > 0.0 { frames / secs } else { f64::NAN },
+            );
+        }
+        md.push('\n');
+    }
+    if let Some(dir) = page.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    std::fs::write(page, md).with_context(|| format!("writing {}", page.display()))?;
+    println!(
+        "wrote {} and the figures in {}",
+        page.display(),
+        fig_dir.display()
+    );
+    Ok(())
+}
+
+fn fmt_ci((m, h): (f64, f64)) -> String {
+    if m.is_nan() {
+        "-".into()
+    } else if h.is_nan() {
+        format!("{m:.3}")
+    } else {
+        format!("{m:.3} ± {h:.3}")
+    }
+}
+
+/// The hand-written discussion of an existing page (between the markers).
+fn existing_discussion(page: &Path) -> String {
+    let Ok(text) = std::fs::read_to_string(page) else {
+        return "(to be written once the runs are done)\n".into();
+    };
+    match (
+        text.find("<!-- discussion -->"),
+        text.find("<!-- /discussion -->"),
+    ) {
+        (Some(a), Some(b)) if b > a => text[a + "<!-- discussion -->".len()..b]
+            .trim_start_matches('\n')
+            .to_owned(),
+        _ => "(to be written once the runs are done)\n".into(),
+    }
+}
+
+/// `path` relative to `from` when both are relative to the same root (the
+/// working directory); otherwise as given.
+fn relative(path: &Path, from: &Path) -> String {
+    let abs = |p: &Path| -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            std::env::current_dir().unwrap_or_default().join(p)
+        }
+    };
+    let (p, f) = (abs(path), abs(from));
+    let pc: Vec<_> = p.components().collect();
+    let fc: Vec<_> = f.components().collect();
+    let common = pc.iter().zip(&fc).take_while(|(a, b)| a == b).count();
+    let mut out = PathBuf::new();
+    for _ in common..fc.len() {
+        out.push("..");
+    }
+    for c in &pc[common..] {
+        out.push(c);
+    }
+    out.display().to_string()
+}
+
+fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(frames: u64, r4: f64, s4: f64) -> EvalRow {
+        EvalRow {
+            frames,
+            mode: "greedy".into(),
+            tasks: 4,
+            returns: vec![0.0, 0.0, 0.0, r4],
+            success: vec![0.0, 0.0, 0.0, s4],
+            lengths: vec![1.0; 4],
+        }
+    }
+
+    #[test]
+    fn statistics_by_hand() {
+        let (m, h) = mean_ci(&[1.0, 3.0]);
+        assert_eq!(m, 2.0);
+        // sd √2, se 1, t(1) = 12.706.
+        assert!((h - 12.706).abs() < 1e-9);
+        assert!(mean_ci(&[5.0]).1.is_nan());
+        let curve = [row(100, 0.2, 0.4), row(200, 0.6, 0.95)];
+        assert_eq!(at(&curve, 3, 50.0), Some(0.1));
+        assert!((at(&curve, 3, 150.0).unwrap() - 0.4).abs() < 1e-12);
+        assert_eq!(at(&curve, 3, 900.0), Some(0.6));
+        assert_eq!(frames_to(&curve, 0.5), Some(200));
+        assert_eq!(frames_to(&curve, 0.99), None);
+        assert_eq!(
+            relative(Path::new("results/a/b.png"), Path::new("docs")),
+            "../results/a/b.png"
+        );
+    }
+}

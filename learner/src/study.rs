@@ -1,0 +1,637 @@
+//! The study runner (`learner study SPEC.toml`): a grid of training runs —
+//! tasks × variants × seeds, in groups — each an in-process training child
+//! process with one libtorch thread, `jobs` at a time, one run dir per
+//! (task, variant, seed). It survives interruption: started again it skips
+//! finished runs (those with a `final_eval.csv`) and resumes unfinished ones
+//! from their newest checkpoint. While it runs it shows a table of the runs.
+//! A bad spec is refused before anything starts, naming the field.
+
+use std::collections::BTreeSet;
+use std::fmt::Write as _;
+use std::io::{IsTerminal, Write as _};
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+use crate::config::TrainConfig;
+use crate::recorder::FINAL_EVAL_FILE;
+
+/// One group of the grid: every task × variant × seed.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudyGroup {
+    /// MiniGrid env ids.
+    pub tasks: Vec<String>,
+    /// Variants (`common::model::PRESETS`).
+    pub variants: Vec<String>,
+    /// Seeds (the config's `run.seed`).
+    pub seeds: Vec<i64>,
+    /// Frame budget of this group's runs (default: the study's).
+    pub frames: Option<u64>,
+}
+
+/// A study spec (TOML).
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudySpec {
+    /// Name, used in the report.
+    pub name: String,
+    /// Where the run dirs go, relative to the spec file's directory.
+    pub out_dir: PathBuf,
+    /// Frame budget per run.
+    pub frames: u64,
+    /// Runs at a time (default: the machine's cores).
+    pub jobs: Option<usize>,
+    /// Held-out tasks per evaluation during training.
+    pub eval_tasks: Option<usize>,
+    /// Held-out tasks of each run's final evaluation.
+    pub final_tasks: Option<usize>,
+    /// Evaluate every this many updates.
+    pub eval_every_updates: Option<usize>,
+    /// Checkpoint every this many updates.
+    pub checkpoint_every: Option<u64>,
+    /// The grid.
+    pub group: Vec<StudyGroup>,
+    /// A training-config TOML table merged into every run's config (any
+    /// subset of `configs/bimrl.toml`'s fields).
+    pub overrides: Option<toml::Table>,
+}
+
+/// One run of the grid.
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub struct StudyRun {
+    /// Env id.
+    pub task: String,
+    /// Variant.
+    pub variant: String,
+    /// Seed.
+    pub seed: i64,
+    /// Frame budget.
+    pub frames: u64,
+}
+
+impl StudyRun {
+    /// Its run dir under `out`: `OUT/TASK/VARIANT/seed-S`.
+    pub fn dir(&self, out: &Path) -> PathBuf {
+        out.join(&self.task)
+            .join(&self.variant)
+            .join(format!("seed-{}", self.seed))
+    }
+
+    fn label(&self) -> String {
+        format!("{} {} s{}", short_task(&self.task), self.variant, self.seed)
+    }
+}
+
+/// `MiniGrid-MultiRoom-N4-S5-v1` → `MultiRoom-N4-S5-v1`.
+pub fn short_task(id: &str) -> &str {
+    id.strip_prefix("MiniGrid-").unwrap_or(id)
+}
+
+impl StudySpec {
+    /// Parses and validates a spec; every error names the field.
+    pub fn parse(text: &str) -> Result<StudySpec> {
+        let spec: StudySpec = toml::from_str(text).context("parsing the study spec")?;
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    /// Reads and validates `path`.
+    pub fn load(path: &Path) -> Result<StudySpec> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        StudySpec::parse(&text).with_context(|| format!("in {}", path.display()))
+    }
+
+    /// Checks every field and that every run's config resolves.
+    pub fn validate(&self) -> Result<()> {
+        if self.frames == 0 {
+            bail!("frames = 0: each run needs a positive frame budget");
+        }
+        if self.jobs == Some(0) {
+            bail!("jobs = 0: at least one run must run at a time");
+        }
+        if self.group.is_empty() {
+            bail!("no [[group]]: the study has no runs");
+        }
+        for (g, group) in self.group.iter().enumerate() {
+            for (field, len) in [
+                ("tasks", group.tasks.len()),
+                ("variants", group.variants.len()),
+                ("seeds", group.seeds.len()),
+            ] {
+                if len == 0 {
+                    bail!("group[{g}].{field} is empty: a group needs at least one");
+                }
+            }
+            if group.frames == Some(0) {
+                bail!("group[{g}].frames = 0: a positive frame budget is needed");
+            }
+            for (i, task) in group.tasks.iter().enumerate() {
+                common::minigrid::lookup(task)
+                    .map_err(|e| anyhow::anyhow!("group[{g}].tasks[{i}]: {e}"))?;
+            }
+            for (i, variant) in group.variants.iter().enumerate() {
+                if !common::model::PRESETS.contains(&variant.as_str()) {
+                    bail!(
+                        "group[{g}].variants[{i}]: unknown variant {variant:?}; known: {}",
+                        common::model::PRESETS.join(", ")
+                    );
+                }
+            }
+        }
+        // Every run's full config must resolve (overrides included).
+        for run in self.runs() {
+            TrainConfig::resolve(&run.variant, Some(&self.run_config(&run)))
+                .with_context(|| format!("the config of run {}", run.label()))?;
+        }
+        Ok(())
+    }
+
+    /// Every run, each once, in a stable order (groups may overlap).
+    pub fn runs(&self) -> Vec<StudyRun> {
+        let mut set = BTreeSet::new();
+        let mut out = Vec::new();
+        for group in &self.group {
+            for task in &group.tasks {
+                for variant in &group.variants {
+                    for &seed in &group.seeds {
+                        let key = (task.clone(), variant.clone(), seed);
+                        if set.insert(key) {
+                            out.push(StudyRun {
+                                task: task.clone(),
+                                variant: variant.clone(),
+                                seed,
+                                frames: group.frames.unwrap_or(self.frames),
+                            });
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// The `--config` TOML of one run: the study's overrides, then its env,
+    /// seed, budget and evaluation settings.
+    pub fn run_config(&self, run: &StudyRun) -> String {
+        let mut table = self.overrides.clone().unwrap_or_default();
+        let section = |table: &mut toml::Table, name: &str| -> toml::Table {
+            table
+                .remove(name)
+                .and_then(|v| v.as_table().cloned())
+                .unwrap_or_default()
+        };
+        let mut r = section(&mut table, "run");
+        r.insert("env_id".into(), run.task.clone().into());
+        r.insert("variant".into(), run.variant.clone().into());
+        r.insert("seed".into(), run.seed.into());
+        r.insert("total_frames".into(), (run.frames as i64).into());
+        r.insert("threads".into(), 1.into());
+        table.insert("run".into(), r.into());
+        let mut e = section(&mut table, "eval");
+        if let Some(t) = self.eval_tasks {
+            e.insert("tasks".into(), (t as i64).into());
+        }
+        if let Some(t) = self.final_tasks {
+            e.insert("final_tasks".into(), (t as i64).into());
+        }
+        if let Some(t) = self.eval_every_updates {
+            e.insert("every_updates".into(), (t as i64).into());
+        }
+        table.insert("eval".into(), e.into());
+        toml::to_string(&table).expect("a TOML table serialises")
+    }
+}
+
+/// Where a run stands.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RunState {
+    /// Has a final evaluation.
+    Done,
+    /// Not started in this study process (maybe partly trained before).
+    Pending,
+    /// A child is training it.
+    Running,
+    /// Its child failed (exit status, last log line).
+    Failed(String),
+    /// Another process (an earlier study's orphan) holds its lock.
+    Busy(u32),
+}
+
+/// The latest `metrics.csv` row of a run: frames, fps, held-out ep-4 return.
+#[derive(Clone, Debug)]
+pub struct Progress {
+    /// Frames trained.
+    pub frames: u64,
+    /// Frames per second of the last training process.
+    pub fps: f64,
+    /// Latest held-out episode-4 return (the run's headline mode).
+    pub eval_ep4: f64,
+    /// Wall-clock seconds of training so far.
+    pub wall_s: f64,
+}
+
+impl Default for Progress {
+    fn default() -> Self {
+        Progress {
+            frames: 0,
+            fps: 0.0,
+            eval_ep4: f64::NAN,
+            wall_s: 0.0,
+        }
+    }
+}
+
+/// Reads a run's progress (zeros, and no return, before its first update).
+pub fn progress(dir: &Path) -> Progress {
+    let Ok(text) = std::fs::read_to_string(dir.join("metrics.csv")) else {
+        return Progress::default();
+    };
+    let mut lines = text.lines();
+    let Some(header) = lines.next() else {
+        return Progress::default();
+    };
+    let cols: Vec<&str> = header.split(',').collect();
+    let Some(last) = lines.rfind(|l| !l.trim().is_empty()) else {
+        return Progress::default();
+    };
+    let cells: Vec<&str> = last.split(',').collect();
+    let get = |name: &str| -> Option<&str> {
+        cols.iter()
+            .position(|c| *c == name)
+            .and_then(|i| cells.get(i).copied())
+    };
+    Progress {
+        frames: get("frames").and_then(|v| v.parse().ok()).unwrap_or(0),
+        fps: get("fps").and_then(|v| v.parse().ok()).unwrap_or(0.0),
+        eval_ep4: get("eval_return_ep4")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(f64::NAN),
+        wall_s: get("wall_s").and_then(|v| v.parse().ok()).unwrap_or(0.0),
+    }
+}
+
+/// The lock file of a run dir: the pid of the training process.
+const LOCK_FILE: &str = "train.lock";
+
+/// The pid in `dir`'s lock when that process is still alive.
+fn live_lock(dir: &Path) -> Option<u32> {
+    let pid: u32 = std::fs::read_to_string(dir.join(LOCK_FILE))
+        .ok()?
+        .trim()
+        .parse()
+        .ok()?;
+    Path::new(&format!("/proc/{pid}")).exists().then_some(pid)
+}
+
+/// Options of `learner study`.
+#[derive(Clone, Debug)]
+pub struct StudyOptions {
+    /// Runs at a time (overrides the spec's).
+    pub jobs: Option<usize>,
+    /// The `learner` binary the children run.
+    pub learner_bin: PathBuf,
+    /// Seconds between table redraws when stdout is not a terminal.
+    pub table_every: Duration,
+    /// Only list the runs and their state.
+    pub dry_run: bool,
+}
+
+/// Runs the study in `spec_path`; returns once every run is done or failed
+/// (an error if any failed), or on SIGINT/SIGTERM (children are stopped;
+/// they resume from their checkpoints next time).
+pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
+    let spec = StudySpec::load(spec_path)?;
+    let base = spec_path.parent().unwrap_or(Path::new("."));
+    let out = base.join(&spec.out_dir);
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let runs = spec.runs();
+    let jobs = opts
+        .jobs
+        .or(spec.jobs)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1);
+    let mut states: Vec<RunState> = runs
+        .iter()
+        .map(|r| {
+            let dir = r.dir(&out);
+            if dir.join(FINAL_EVAL_FILE).is_file() {
+                RunState::Done
+            } else if let Some(pid) = live_lock(&dir) {
+                RunState::Busy(pid)
+            } else {
+                RunState::Pending
+            }
+        })
+        .collect();
+    println!(
+        "study {:?}: {} runs ({} done), {} at a time, run dirs under {}",
+        spec.name,
+        runs.len(),
+        states.iter().filter(|s| **s == RunState::Done).count(),
+        jobs,
+        out.display()
+    );
+    if opts.dry_run {
+        print!("{}", table(&runs, &states, &out, None));
+        return Ok(());
+    }
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the tokio runtime")?;
+    runtime.block_on(supervise(&spec, &runs, &mut states, &out, jobs, opts))?;
+    print!("{}", table(&runs, &states, &out, None));
+    let failed: Vec<String> = runs
+        .iter()
+        .zip(&states)
+        .filter_map(|(r, s)| match s {
+            RunState::Failed(why) => Some(format!("{}: {why}", r.label())),
+            _ => None,
+        })
+        .collect();
+    if !failed.is_empty() {
+        bail!("{} runs failed:\n{}", failed.len(), failed.join("\n"));
+    }
+    Ok(())
+}
+
+/// Starts, watches and replaces children until nothing is left to run.
+async fn supervise(
+    spec: &StudySpec,
+    runs: &[StudyRun],
+    states: &mut [RunState],
+    out: &Path,
+    jobs: usize,
+    opts: &StudyOptions,
+) -> Result<()> {
+    let mut children: Vec<(usize, tokio::process::Child)> = Vec::new();
+    let tty = std::io::stdout().is_terminal();
+    let started = Instant::now();
+    let mut last_table = Instant::now() - opts.table_every;
+    #[cfg(unix)]
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .context("listening for SIGTERM")?;
+    loop {
+        while children.len() < jobs {
+            let Some(i) = states.iter().position(|s| *s == RunState::Pending) else {
+                break;
+            };
+            let run = &runs[i];
+            let child = spawn_run(spec, run, out, &opts.learner_bin)
+                .with_context(|| format!("starting run {}", run.label()))?;
+            states[i] = RunState::Running;
+            children.push((i, child));
+        }
+        if children.is_empty() {
+            return Ok(());
+        }
+        #[cfg(unix)]
+        let stop = tokio::select! {
+            _ = tokio::time::sleep(Duration::from_secs(1)) => false,
+            _ = tokio::signal::ctrl_c() => true,
+            _ = term.recv() => true,
+        };
+        #[cfg(not(unix))]
+        let stop = tokio::select! {
+            _ = tokio::time::sleep(Duration::from_secs(1)) => false,
+            _ = tokio::signal::ctrl_c() => true,
+        };
+        if stop {
+            println!("\nstopping: the runs resume from their checkpoints next time");
+            for (i, mut child) in children.drain(..) {
+                let _ = child.start_kill();
+                let _ = child.wait().await;
+                states[i] = RunState::Pending;
+                let _ = std::fs::remove_file(runs[i].dir(out).join(LOCK_FILE));
+            }
+            bail!("study interrupted");
+        }
+        let mut k = 0;
+        while k < children.len() {
+            let (i, child) = &mut children[k];
+            match child.try_wait().context("watching a run")? {
+                Some(status) => {
+                    let dir = runs[*i].dir(out);
+                    let _ = std::fs::remove_file(dir.join(LOCK_FILE));
+                    states[*i] = if dir.join(FINAL_EVAL_FILE).is_file() {
+                        RunState::Done
+                    } else {
+                        RunState::Failed(format!("{status}; {}", last_line(&dir.join("train.log"))))
+                    };
+                    children.swap_remove(k);
+                }
+                None => k += 1,
+            }
+        }
+        if last_table.elapsed() >= opts.table_every || (tty && last_table.elapsed().as_secs() >= 2)
+        {
+            let text = table(runs, states, out, Some(started.elapsed()));
+            if tty {
+                print!("\x1b[H\x1b[2J{text}");
+            } else {
+                print!("{text}");
+            }
+            let _ = std::io::stdout().flush();
+            last_table = Instant::now();
+        }
+    }
+}
+
+/// Starts one run's training child: `learner --in-process` with the run's
+/// config, `--resume`, one libtorch thread, output into `RUN_DIR/train.log`.
+fn spawn_run(
+    spec: &StudySpec,
+    run: &StudyRun,
+    out: &Path,
+    bin: &Path,
+) -> Result<tokio::process::Child> {
+    let dir = run.dir(out);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let cfg_path = dir.join("study-run.toml");
+    std::fs::write(&cfg_path, spec.run_config(run))
+        .with_context(|| format!("writing {}", cfg_path.display()))?;
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join("train.log"))
+        .context("opening train.log")?;
+    let mut cmd = tokio::process::Command::new(bin);
+    cmd.arg("--in-process")
+        .arg("--resume")
+        .arg("--variant")
+        .arg(&run.variant)
+        .arg("--config")
+        .arg(&cfg_path)
+        .arg("--run-dir")
+        .arg(&dir)
+        .arg("--checkpoint-every")
+        .arg(spec.checkpoint_every.unwrap_or(5).to_string())
+        .env("OMP_NUM_THREADS", "1")
+        .stdin(Stdio::null())
+        .stdout(log.try_clone().context("duplicating the log handle")?)
+        .stderr(log)
+        .kill_on_drop(true);
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("running {}", bin.display()))?;
+    if let Some(pid) = child.id() {
+        std::fs::write(dir.join(LOCK_FILE), format!("{pid}\n")).context("writing the lock")?;
+    }
+    Ok(child)
+}
+
+fn last_line(path: &Path) -> String {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .map(str::to_owned)
+        })
+        .unwrap_or_else(|| "no log".into())
+}
+
+/// The runs table: state, frames of budget, fps, latest ep-4 return, ETA.
+fn table(runs: &[StudyRun], states: &[RunState], out: &Path, elapsed: Option<Duration>) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<44} {:<8} {:>19} {:>7} {:>8} {:>9}",
+        "run", "state", "frames", "fps", "eval ep4", "ETA"
+    );
+    let (mut left, mut rate) = (0u64, 0.0);
+    for (run, state) in runs.iter().zip(states) {
+        let p = progress(&run.dir(out));
+        let remaining = run.frames.saturating_sub(p.frames);
+        let (name, eta) = match state {
+            RunState::Done => ("done".to_owned(), "-".to_owned()),
+            RunState::Pending => ("pending".to_owned(), "-".to_owned()),
+            RunState::Running => {
+                rate += p.fps;
+                let eta = if p.fps > 0.0 {
+                    format_secs(remaining as f64 / p.fps)
+                } else {
+                    "?".into()
+                };
+                ("running".to_owned(), eta)
+            }
+            RunState::Failed(_) => ("FAILED".to_owned(), "-".to_owned()),
+            RunState::Busy(pid) => (format!("pid {pid}"), "-".to_owned()),
+        };
+        if !matches!(state, RunState::Done | RunState::Failed(_)) {
+            left += remaining;
+        }
+        let _ = writeln!(
+            s,
+            "{:<44} {:<8} {:>9}/{:<9} {:>7.0} {:>8} {:>9}",
+            run.label(),
+            name,
+            p.frames,
+            run.frames,
+            p.fps,
+            if p.eval_ep4.is_nan() {
+                "-".to_owned()
+            } else {
+                format!("{:.3}", p.eval_ep4)
+            },
+            eta
+        );
+    }
+    let done = states.iter().filter(|s| **s == RunState::Done).count();
+    let _ = writeln!(
+        s,
+        "{done}/{} done, {} frames left{}{}",
+        runs.len(),
+        left,
+        if rate > 0.0 {
+            format!(", study ETA {}", format_secs(left as f64 / rate))
+        } else {
+            String::new()
+        },
+        elapsed.map_or(String::new(), |e| format!(
+            ", elapsed {}",
+            format_secs(e.as_secs_f64())
+        ))
+    );
+    s
+}
+
+fn format_secs(s: f64) -> String {
+    let s = s.max(0.0) as u64;
+    format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SPEC: &str = r#"
+name = "t"
+out_dir = "runs"
+frames = 1000
+[[group]]
+tasks = ["MiniGrid-Empty-5x5-v0", "MiniGrid-DoorKey-5x5-v0"]
+variants = ["rl2", "bimrl"]
+seeds = [1, 2]
+[[group]]
+tasks = ["MiniGrid-Empty-5x5-v0"]
+variants = ["rl2"]
+seeds = [2, 3]
+frames = 500
+[overrides.ppo]
+epochs = 1
+"#;
+
+    #[test]
+    fn groups_make_each_run_once_with_its_own_config() {
+        let spec = StudySpec::parse(SPEC).expect("valid");
+        let runs = spec.runs();
+        assert_eq!(runs.len(), 9, "8 + one new seed");
+        let extra = runs.iter().find(|r| r.seed == 3).expect("seed 3");
+        assert_eq!(extra.frames, 500);
+        let cfg = TrainConfig::resolve(&extra.variant, Some(&spec.run_config(extra))).expect("cfg");
+        assert_eq!(
+            (cfg.run.seed, cfg.run.total_frames, cfg.ppo.epochs),
+            (3, 500, 1)
+        );
+        assert_eq!(cfg.run.env_id, "MiniGrid-Empty-5x5-v0");
+        assert_eq!(
+            extra.dir(Path::new("o")),
+            Path::new("o/MiniGrid-Empty-5x5-v0/rl2/seed-3")
+        );
+    }
+
+    #[test]
+    fn a_bad_spec_is_refused_naming_the_field() {
+        let cases = [
+            (
+                SPEC.replace("MiniGrid-DoorKey-5x5-v0", "MiniGrid-Nope-v0"),
+                "group[0].tasks[1]",
+            ),
+            (
+                SPEC.replace("\"rl2\", \"bimrl\"", "\"rl2\", \"bimrl-x\""),
+                "group[0].variants[1]",
+            ),
+            (
+                SPEC.replace("seeds = [2, 3]", "seeds = []"),
+                "group[1].seeds",
+            ),
+            (SPEC.replace("frames = 1000", "frames = 0"), "frames = 0"),
+            (SPEC.replace("epochs = 1", "epochs = 0"), "ppo.epochs"),
+            (
+                SPEC.replace("name = \"t\"", "name = \"t\"\nbogus = 1"),
+                "bogus",
+            ),
+        ];
+        for (text, field) in cases {
+            let err = format!("{:#}", StudySpec::parse(&text).unwrap_err());
+            assert!(err.contains(field), "{field}: {err}");
+        }
+    }
+}
