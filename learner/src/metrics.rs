@@ -580,8 +580,23 @@ mod tests {
         m.inc_rejected("bad_action");
         m.inc_stale();
         m.set_actors_connected(3);
+        for lag in [0, 3, 3, 5, 40] {
+            m.observe_policy_lag(lag);
+        }
+        m.add_updates_skipped("gradient", 2);
+        m.set_diagnostic("hebb_w_max_abs", 0.05);
         let text = m.render();
         for line in [
+            "bimrl_policy_lag_bucket{le=\"0\"} 1",
+            "bimrl_policy_lag_bucket{le=\"2\"} 1",
+            "bimrl_policy_lag_bucket{le=\"3\"} 3",
+            "bimrl_policy_lag_bucket{le=\"8\"} 4",
+            "bimrl_policy_lag_bucket{le=\"16\"} 4",
+            "bimrl_policy_lag_bucket{le=\"+Inf\"} 5",
+            "bimrl_policy_lag_sum 51",
+            "bimrl_policy_lag_count 5",
+            "bimrl_updates_skipped_total{reason=\"gradient\"} 2",
+            "bimrl_diagnostic{name=\"hebb_w_max_abs\"} 0.05",
             "bimrl_frames_total 1000",
             "bimrl_updates_total 1",
             "bimrl_policy_version 5",

@@ -1371,8 +1371,52 @@ mod tests {
                 (shares - 1.0).abs() < 1e-6,
                 "update {u}: shares sum to {shares}"
             );
+            // The diagnostics the paper's claims need are measured every update.
+            for key in [
+                "reward/bonus_mean",
+                "reward/bonus_share",
+                "memory/hebb_w_max_abs",
+                "memory/hebb_w_norm",
+                "memory/hebb_attention",
+                "belief/kl_ep1",
+                "belief/kl_ep4",
+                "lag/mean",
+                "clipfrac_lag/0",
+                "optim/lr_policy",
+                "optim/lr_model",
+                "guard/skipped_total",
+            ] {
+                assert!(stats.contains_key(key), "update {u}: no {key}");
+            }
+            let w = stats["memory/hebb_w_max_abs"];
+            assert!(w <= 1.0, "update {u}: |W| {w}");
+            let att = stats["memory/hebb_attention"];
+            assert!((0.0..=1.0).contains(&att), "update {u}: attention {att}");
         }
         assert_eq!(learner.skipped_total(), 0);
+    }
+
+    #[test]
+    fn value_prediction_targets_are_normalised() {
+        // Every task succeeds at its last step: ×50 returns, as once agents
+        // solve the task. Raw targets make the loss grow with them.
+        let loss = |normalize: bool| {
+            let mut cfg = tiny("bimrl", "MiniGrid-MultiRoom-N2-S4-v0");
+            cfg.value_prediction.normalize_targets = normalize;
+            let mut learner = Learner::new(cfg, Device::Cpu).expect("learner");
+            let mut tasks = collect(&learner, 3);
+            for t in &mut tasks {
+                let last = t.rewards.len() - 1;
+                t.rewards[last] = 1.0;
+            }
+            learner.update(&tasks)["losses/value_prediction"]
+        };
+        let (raw, normalised) = (loss(false), loss(true));
+        assert!(normalised < 5.0, "normalised targets: loss {normalised}");
+        assert!(
+            raw > 10.0 * normalised,
+            "raw {raw} vs normalised {normalised}"
+        );
     }
 
     #[test]

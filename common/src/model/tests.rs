@@ -552,6 +552,7 @@ fn the_hebbian_matrix_stays_bounded_over_whole_tasks() {
     // raw ReLU keys grew it to hundreds on KeyCorridor within one task.
     for env in ["MiniGrid-KeyCorridorS3R2-v0", "MiniGrid-MultiRoom-N6-v0"] {
         let largest = largest_hebbian_weight(env, 20);
+        eprintln!("{env}: max |W| after a consolidation = {largest:.3e}");
         assert!(
             largest.is_finite() && largest <= 1.0,
             "{env}: max |W| = {largest}"
