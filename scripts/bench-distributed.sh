@@ -14,29 +14,10 @@ secs=${1:-60}
 num_envs=${2:-64}
 env_id=${3:-MiniGrid-MultiRoom-N4-S5-v1}
 variant=${4:-bimrl}
-bash scripts/setup.sh >/dev/null
-# The venvs may be new: recompute the paths that env.sh derives from them.
-source scripts/env.sh
-cargo build --release --quiet -p learner -p actor
-bin=$CARGO_TARGET_DIR/release
-work=$(mktemp -d)
-pids=()
-cleanup() {
-    for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
-    wait 2>/dev/null || true
-    rm -rf "$work"
-}
-trap cleanup EXIT INT TERM
+source scripts/loopback-cluster.sh
 
 scrape() { curl -fsS "http://127.0.0.1:$1/metrics" 2>/dev/null || true; }
 value() { awk -v k="$2" '$1 == k { print $2 }' <<<"$1"; }
-port_from() {  # waits for RUN_DIR/$2 and prints its port
-    for _ in $(seq 1 240); do
-        [[ -s $1/$2 ]] && { sed 's/.*://' "$1/$2"; return; }
-        sleep 0.25
-    done
-    echo "no $2 in $1" >&2; exit 1
-}
 
 # phase NAME EXTRA_LEARNER_FLAGS...: prints "frames seconds" between the first
 # and the last change of the frame counter within $secs seconds, and keeps the

@@ -14,25 +14,7 @@ secs=${1:-240}
 counts=${2:-"1 4"}
 envs=${3:-64}
 env_id=${ENV_ID:-MiniGrid-MultiRoom-N4-S5-v1}
-bash scripts/setup.sh >/dev/null
-source scripts/env.sh
-cargo build --release --quiet -p learner -p actor
-bin=$CARGO_TARGET_DIR/release
-work=$(mktemp -d)
-pids=()
-cleanup() {
-    for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
-    wait 2>/dev/null || true
-    rm -rf "$work"
-}
-trap cleanup EXIT INT TERM
-port_from() {
-    for _ in $(seq 1 240); do
-        [[ -s $1/$2 ]] && { sed 's/.*://' "$1/$2"; return; }
-        sleep 0.25
-    done
-    echo "no $2 in $1" >&2; exit 1
-}
+source scripts/loopback-cluster.sh
 printf '%-7s %-8s %-9s %-10s %-40s %s\n' actors updates lag_mean lag_max "tasks with lag 0/1/2/3/4+ (share)" "clip fraction at lag 0/1/2/3/4+"
 for n in $counts; do
     dir=$work/actors-$n

@@ -269,10 +269,51 @@ pub fn read_meta(dir: &Path) -> Result<CheckpointMeta, CheckpointError> {
     Ok(meta)
 }
 
+/// The fields whose values differ between a checkpoint's training config
+/// and `now`, as `field = saved (now value)`, leaving out what a resumed run
+/// may change without changing what it trains: the frame budget, the thread
+/// count, the evaluation schedule and the non-finite guard.
+fn training_differences(
+    saved: &crate::config::TrainConfig,
+    now: &crate::config::TrainConfig,
+) -> Vec<String> {
+    fn walk(prefix: &str, a: &toml::Value, b: &toml::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (toml::Value::Table(x), toml::Value::Table(y)) => {
+                for (k, va) in x {
+                    let name = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    match y.get(k) {
+                        Some(vb) => walk(&name, va, vb, out),
+                        None => out.push(format!("{name} = {va} (now unset)")),
+                    }
+                }
+            }
+            (x, y) if x != y => out.push(format!("{prefix} = {x} (now {y})")),
+            _ => {}
+        }
+    }
+    let mut saved = saved.clone();
+    saved.run.total_frames = now.run.total_frames;
+    saved.run.threads = now.run.threads;
+    saved.eval = now.eval.clone();
+    saved.guard = now.guard.clone();
+    let (Ok(a), Ok(b)) = (toml::Value::try_from(&saved), toml::Value::try_from(now)) else {
+        return vec!["config (does not serialise)".into()];
+    };
+    let mut out = Vec::new();
+    walk("", &a, &b, &mut out);
+    out
+}
+
 /// Loads the checkpoint in `dir` into `learner`, which must have been built
 /// from the same config (checked field by field against `config.toml`,
-/// except the frame budget, which a resumed run may extend). Returns the
-/// checkpoint's meta (run id, counters).
+/// except the frame budget, which a resumed run may extend, the thread
+/// count, the evaluation schedule and the guard). Returns the checkpoint's
+/// meta (run id, counters).
 pub fn load(dir: &Path, learner: &mut Learner) -> Result<CheckpointMeta, CheckpointError> {
     let invalid = |why: String| CheckpointError::Invalid {
         path: dir.to_owned(),
@@ -288,6 +329,14 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<CheckpointMeta, Checkpo
         return Err(invalid(format!(
             "saved for variant {} on {}, not {} on {}",
             saved.run.variant, saved.run.env_id, learner.cfg.run.variant, learner.cfg.run.env_id
+        )));
+    }
+    let changed = training_differences(&saved, &learner.cfg);
+    if !changed.is_empty() {
+        return Err(invalid(format!(
+            "trained with other settings than now ({}): resume with the run's own config \
+             (its config.toml) or start a new run dir",
+            changed.join(", ")
         )));
     }
     load_vs(&mut learner.agent.vs, &dir.join("agent.safetensors"))?;

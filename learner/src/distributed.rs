@@ -426,6 +426,9 @@ impl Trainer {
                 .block_on(async { tokio::time::timeout(RECV_POLL, rx.recv()).await })
             {
                 Ok(Some(submitted)) => tasks.push(submitted.trajectory),
+                // A stop closes the service, and with it the queue, maybe
+                // before this loop saw the flag: that is a normal shutdown.
+                Ok(None) if self.stopping() => return Ok(false),
                 Ok(None) => bail!("the service closed the trajectory queue"),
                 Err(_elapsed) => {}
             }

@@ -10,11 +10,12 @@ use crate::config::TrainConfig;
 use crate::trainer::CurvePoint;
 
 const W: usize = 1100;
-const H: usize = 520;
+const H: usize = 540;
 const LEFT: usize = 70;
 /// The legend lives in the right margin, outside the data.
-const RIGHT: usize = 250;
-const TOP: usize = 50;
+const RIGHT: usize = 300;
+/// Room for the title and, below it, the y-axis label.
+const TOP: usize = 70;
 const BOTTOM: usize = 60;
 
 /// 5×7 glyphs, one byte per row (low 5 bits, MSB left).
@@ -129,7 +130,7 @@ impl Canvas {
 }
 
 fn label(v: f64) -> String {
-    if v >= 1e6 {
+    if v >= 1e5 {
         format!("{:.1}M", v / 1e6)
     } else if v >= 1e3 {
         format!("{:.0}K", v / 1e3)
@@ -164,21 +165,25 @@ pub const PALETTE: [[u8; 3]; 10] = [
     [20, 20, 20],
 ];
 
-/// Draws `series` (y in [0, 1]) against x into a PNG at `out`.
+/// Draws `series` (y in [0, 1]) against x into a PNG at `out`; the x axis
+/// runs to `x_max` (default: the largest x drawn).
 pub fn line_chart(
     title: &str,
     x_label: &str,
     y_label: &str,
     series: &[Series],
+    x_max: Option<f64>,
     out: &Path,
 ) -> Result<()> {
     let mut c = Canvas {
         px: vec![255; W * H * 3],
     };
-    let x_max = series
-        .iter()
-        .flat_map(|s| s.points.iter().map(|p| p.0))
-        .fold(1.0f64, f64::max);
+    let x_max = x_max.unwrap_or_else(|| {
+        series
+            .iter()
+            .flat_map(|s| s.points.iter().map(|p| p.0))
+            .fold(1.0f64, f64::max)
+    });
     // Bands first, blended, so every line stays visible on top.
     {
         let (pw, ph) = ((W - LEFT - RIGHT) as f64, (H - TOP - BOTTOM) as f64);
@@ -256,7 +261,7 @@ pub fn line_chart(
         [0, 0, 0],
         2,
     );
-    c.text(LEFT as i64, 14, title, 2, [0, 0, 0]);
+    c.text(LEFT as i64, 10, title, 2, [0, 0, 0]);
     c.text((W / 2) as i64 - 40, (H - 22) as i64, x_label, 2, [0, 0, 0]);
     c.text(6, TOP as i64 - 22, y_label, 2, [0, 0, 0]);
     for (k, s) in series.iter().enumerate() {
@@ -321,5 +326,12 @@ pub fn learning_curve(curve: &[CurvePoint], cfg: &TrainConfig, out: &Path) -> Re
         cfg.run.variant,
         cfg.run.env_id.trim_start_matches("MiniGrid-")
     );
-    line_chart(&title, "FRAMES", "RETURN (HELD-OUT, GREEDY)", &series, out)
+    line_chart(
+        &title,
+        "FRAMES",
+        "RETURN (HELD-OUT, GREEDY)",
+        &series,
+        Some(cfg.run.total_frames as f64),
+        out,
+    )
 }

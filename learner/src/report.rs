@@ -162,6 +162,11 @@ fn frames_to(curve: &[EvalRow], level: f64) -> Option<u64> {
 type Band = (Vec<(f64, f64)>, Vec<(f64, f64, f64)>);
 
 fn mean_curve(runs: &[&RunData], k: usize) -> Band {
+    let runs: Vec<&RunData> = runs
+        .iter()
+        .copied()
+        .filter(|r| !r.curve.is_empty())
+        .collect();
     let reached = runs
         .iter()
         .map(|r| r.curve.last().map_or(0.0, |e| e.frames as f64))
@@ -243,8 +248,14 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             let fig = fig_dir.join(format!("{}-{kind}.png", name.to_lowercase()));
             let names: Vec<String> = set
                 .iter()
-                .map(|v| format!("{v} (n={})", variants[*v].len()))
+                .map(|v| {
+                    let with_data = variants[*v].iter().filter(|r| !r.curve.is_empty()).count();
+                    format!("{v} (n={with_data})")
+                })
                 .collect();
+            if !variants.values().flatten().any(|r| !r.curve.is_empty()) {
+                continue;
+            }
             let mut series = Vec::new();
             for (i, v) in set.iter().enumerate() {
                 let runs: Vec<&RunData> = variants[*v].iter().collect();
@@ -256,11 +267,17 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                     band,
                 });
             }
+            let budget = set
+                .iter()
+                .flat_map(|v| variants[*v].iter().map(|r| r.run.frames))
+                .max()
+                .unwrap_or(1) as f64;
             line_chart(
                 &format!("{name}: EPISODE-4 RETURN ({kind})"),
                 "FRAMES",
                 "HELD-OUT RETURN, GREEDY",
                 &series,
+                Some(budget),
                 &fig,
             )?;
             let _ = writeln!(md, "![{name} {kind}]({})\n", rel(&fig));
@@ -297,15 +314,19 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                 "EPISODE",
                 "HELD-OUT RETURN, GREEDY",
                 &series,
+                None,
                 &fig,
             )?;
             let _ = writeln!(md, "![{name} adaptation]({})\n", rel(&fig));
         }
         let _ = writeln!(
             md,
-            "| method | seeds (done) | tasks | ep-1 return | ep-4 return | ep-4 success | ep-4 − ep-1 | ep-4 return (sampled) | ep-4 success (sampled) | frames to 0.5 | frames to 0.9 | wall-clock | frames/s |"
+            "| method | seeds (done) | frames trained | tasks | ep-1 return | ep-4 return | ep-4 success | ep-4 − ep-1 | ep-4 return (sampled) | ep-4 success (sampled) | frames to 0.5 | frames to 0.9 | wall-clock | frames/s |"
         );
-        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+        let _ = writeln!(
+            md,
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+        );
         for (variant, runs) in variants {
             let finals: Vec<&(EvalRow, EvalRow)> =
                 runs.iter().filter_map(|r| r.final_eval.as_ref()).collect();
@@ -333,12 +354,15 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             let wall: f64 = runs.iter().map(|r| r.wall_s).sum::<f64>() / runs.len().max(1) as f64;
             let frames: f64 = runs.iter().map(|r| r.frames as f64).sum();
             let secs: f64 = runs.iter().map(|r| r.wall_s).sum();
+            let budget: u64 = runs.iter().map(|r| r.run.frames).sum();
             let _ = writeln!(
                 md,
-                "| {variant} | {} ({}) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {:.0} |",
+                "| {variant} | {} ({}) | {:.2}M / {:.2}M | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {} |",
                 runs.len(),
                 finals.len(),
-                finals.first().map_or(0, |f| f.0.tasks),
+                frames / 1e6,
+                budget as f64 / 1e6,
+                finals.first().map_or("-".to_owned(), |f| f.0.tasks.to_string()),
                 col(&|f| f.0.returns[0]),
                 col(&|f| last(&f.0.returns)),
                 col(&|f| last(&f.0.success)),
@@ -348,7 +372,11 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                 reach(0.5),
                 reach(0.9),
                 wall / 60.0,
-                if secs > 0.0 { frames / secs } else { f64::NAN },
+                if secs > 0.0 {
+                    format!("{:.0}", frames / secs)
+                } else {
+                    "-".to_owned()
+                },
             );
         }
         md.push('\n');

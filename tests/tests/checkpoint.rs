@@ -101,6 +101,23 @@ fn save_then_load_restores_weights_optimisers_counters_and_buffer() {
         );
         assert_eq!(fresh.buffer.len(), learner.buffer.len());
         assert!(fresh.buffer.iter().eq(learner.buffer.iter()));
+        // A larger budget, another thread count or evaluation schedule may
+        // resume; other training settings may not, and the refusal names them.
+        let mut longer = cfg.clone();
+        longer.run.total_frames *= 2;
+        longer.run.threads = 2;
+        longer.eval.tasks += 1;
+        let mut resumed = Learner::new(longer, Device::Cpu).expect("learner");
+        load(&path, &mut resumed).expect("a longer run resumes");
+        let mut other = cfg.clone();
+        other.ppo.epochs += 1;
+        other.ppo.clip = 0.2;
+        let mut changed = Learner::new(other, Device::Cpu).expect("learner");
+        let err = load(&path, &mut changed).unwrap_err().to_string();
+        assert!(
+            err.contains("ppo.epochs") && err.contains("ppo.clip = 0.05 (now 0.2)"),
+            "{err}"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -637,7 +637,11 @@ fn a_study_survives_interruption_resumes_and_reports() {
     );
     assert!(report.wait_exit(Duration::from_secs(60)).success());
     let md = std::fs::read_to_string(&page).expect("page");
-    assert!(md.contains("| rl2 | 2 (2) | 4 |"), "{md}");
+    let row = md
+        .lines()
+        .find(|l| l.starts_with("| rl2 | 2 (2) |"))
+        .unwrap_or_else(|| panic!("no finished rl2 row in\n{md}"));
+    assert!(row.contains("| 4 |"), "4 final tasks: {row}");
     assert!(dir.join("runs/empty-5x5-v0-methods.png").is_file());
     assert!(dir.join("runs/empty-5x5-v0-adaptation.png").is_file());
     // A bad spec is refused before anything starts, naming the field.
