@@ -141,10 +141,10 @@ pub struct ValuePredictionConfig {
     pub k: usize,
     /// Target kind.
     pub target: ValueTarget,
-    /// Regress on targets z-normalised with running statistics of the
-    /// targets (the learner's, checkpointed) instead of raw returns: the
-    /// targets are returns of ×c_ext rewards and grow with success, which
-    /// let this loss swamp every other term.
+    /// Regress on targets z-scored with each update's own mean and
+    /// deviation instead of raw returns: the targets are returns of ×c_ext
+    /// rewards and grow with success, which let this loss swamp every other
+    /// term (and cumulative running statistics lag behind that drift).
     pub normalize_targets: bool,
     /// Source times sampled per task.
     pub times: usize,

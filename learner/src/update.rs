@@ -70,9 +70,6 @@ pub struct Learner {
     /// Test and drill hook: the next optimiser step's first gradient becomes
     /// NaN (then the flag clears).
     pub poison_next_grad: bool,
-    /// Running statistics of the level-2 value-prediction targets
-    /// (learner-only: they live in `decoders_vs`, so checkpoints keep them).
-    vp_norm: RunningNorm,
     /// Running variance of the discounted task return of c_ext·r_ext, for
     /// `reward.normalize_for_policy` (also in `decoders_vs`).
     return_norm: RunningNorm,
@@ -267,7 +264,6 @@ impl Learner {
         let buffer = TaskBuffer::new(cfg.elbo.buffer_tasks);
         let rng = SplitMix64::for_seed(cfg.run.seed as u64);
         let stats = decoders_vs.root() / "learner_stats";
-        let vp_norm = RunningNorm::new(&stats / "value_targets", 1);
         let return_norm = RunningNorm::new(&stats / "policy_return", 1);
         let mut learner = Learner {
             cfg,
@@ -284,7 +280,6 @@ impl Learner {
             skipped: BTreeMap::new(),
             skipped_in_row: 0,
             poison_next_grad: false,
-            vp_norm,
             return_norm,
             device,
         };
@@ -568,19 +563,7 @@ impl Learner {
                 / batch.frames().max(1) as f64,
         );
         if self.cfg.value_prediction.normalize_targets {
-            // Statistics move with this batch first, then it is normalised
-            // with them (as the running norms of the memory).
-            let all: Vec<f32> = vp_targets.iter().flatten().copied().collect();
-            self.vp_norm
-                .update(&Tensor::from_slice(&all).reshape([-1, 1]));
-            vp_targets = vp_targets
-                .into_iter()
-                .map(|v| {
-                    let t = Tensor::from_slice(&v).reshape([-1, 1]);
-                    Vec::<f32>::try_from(self.vp_norm.forward(&t).reshape([-1]))
-                        .expect("normalised targets")
-                })
-                .collect();
+            vp_targets = standardize(vp_targets);
         }
         self.diagnostics(tasks, &batch, &out0, &mut stats);
 
@@ -1043,6 +1026,29 @@ impl Learner {
             }
         }
     }
+}
+
+/// Targets z-scored with this batch's own mean and deviation: the level-2
+/// targets are returns of ×c_ext rewards whose distribution moves with
+/// success (all zeros, then bimodal around tens), which cumulative running
+/// statistics follow too slowly (they normalised late returns to the ±10
+/// clip and the term swamped the total); per batch, as PPO's advantages.
+fn standardize(targets: Vec<Vec<f32>>) -> Vec<Vec<f32>> {
+    let all: Vec<f64> = targets.iter().flatten().map(|&x| f64::from(x)).collect();
+    if all.is_empty() {
+        return targets;
+    }
+    let mean = all.iter().sum::<f64>() / all.len() as f64;
+    let var = all.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / all.len() as f64;
+    let scale = 1.0 / (var.sqrt() + 1e-8);
+    targets
+        .into_iter()
+        .map(|v| {
+            v.into_iter()
+                .map(|x| ((f64::from(x) - mean) * scale) as f32)
+                .collect()
+        })
+        .collect()
 }
 
 /// The stats key of a loss term's share of the total.
