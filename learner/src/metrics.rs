@@ -12,7 +12,7 @@
 //! | `bimrl_learner_fps` | gauge | env steps trained on per second, as the trainer measures it |
 //! | `bimrl_loss{name}` | gauge | latest value of each loss term, named by the trainer |
 //! | `bimrl_eval_return{episode}` | gauge | mean evaluation return of episode 1..=N of a task |
-//! | `bimrl_learner_time_share{section}` | gauge | fraction of the trainer thread's wall time spent in `update`, `publish` (weights export + broadcast), `receive` (dequeuing trajectories: transport and waiting for actors), `eval`, `checkpoint` |
+//! | `bimrl_learner_time_share{section}` | gauge | fraction of the trainer thread's wall time spent in `update`, `publish` (weights export + broadcast), `receive` (dequeuing trajectories: transport and waiting for actors), `eval` (the run recorder after each update: held-out evaluations, the CSV row, periodic checkpoints), `checkpoint` (the last checkpoint and the final evaluation when training stops) |
 //! | `bimrl_trajectories_received_total` | counter | trajectory messages received (any outcome) |
 //! | `bimrl_trajectories_accepted_total` | counter | trajectories queued for training |
 //! | `bimrl_trajectories_rejected_total{reason}` | counter | malformed trajectories, by fixed reason label |
