@@ -89,6 +89,10 @@ pub struct CheckpointMeta {
     pub frames: u64,
     /// State of the learner's SplitMix64 stream.
     pub rng_state: u64,
+    /// CRC-32 of every other file of the checkpoint, by file name (absent in
+    /// checkpoints written before checksums existed: those load unverified).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub checksums: BTreeMap<String, u32>,
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
@@ -174,6 +178,12 @@ pub fn latest(run_dir: &Path) -> Option<PathBuf> {
     list(run_dir).pop().map(|(_, p)| p)
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Test hook: `save` of this update fails as a full disk would.
+    pub(crate) static FAIL_SAVE_AT: std::cell::Cell<Option<u64>> = const { std::cell::Cell::new(None) };
+}
+
 /// Writes `learner`'s full state as `run_dir/ckpt-<updates>/` (atomically),
 /// then keeps only the newest `keep` checkpoints (`keep` ≥ 1). Returns the
 /// checkpoint's directory.
@@ -189,6 +199,13 @@ pub fn save(
         std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
     }
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    #[cfg(test)]
+    if FAIL_SAVE_AT.with(std::cell::Cell::get) == Some(learner.updates) {
+        return Err(CheckpointError::Io {
+            path: tmp,
+            source: std::io::Error::other("injected write failure (no space left)"),
+        });
+    }
     save_vs(&learner.agent.vs, &tmp.join("agent.safetensors"))?;
     save_vs(&learner.decoders_vs, &tmp.join("decoders.safetensors"))?;
     if let Some(rnd) = &learner.rnd {
@@ -208,12 +225,23 @@ pub fn save(
     }
     write_synced(&tmp.join("buffer.bin"), &buffer)?;
     write_synced(&tmp.join("config.toml"), learner.cfg.to_toml().as_bytes())?;
+    let mut checksums = BTreeMap::new();
+    for entry in std::fs::read_dir(&tmp).map_err(io(&tmp))? {
+        let path = entry.map_err(io(&tmp))?.path();
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        checksums.insert(name, crc32fast::hash(&bytes));
+    }
     let meta = CheckpointMeta {
         format_version: CHECKPOINT_FORMAT_VERSION,
         run_id: run_id.to_owned(),
         updates: learner.updates,
         frames: learner.frames,
         rng_state: learner.rng.state(),
+        checksums,
     };
     let json = serde_json::to_string_pretty(&meta).expect("meta serialises");
     write_synced(&tmp.join("meta.json"), json.as_bytes())?;
@@ -241,7 +269,11 @@ pub fn prune(run_dir: &Path, keep: usize) -> Result<(), CheckpointError> {
             let name = e.file_name().to_string_lossy().into_owned();
             if name.starts_with(PREFIX) && name.ends_with(TMP_SUFFIX) {
                 let path = e.path();
-                std::fs::remove_dir_all(&path).map_err(io(&path))?;
+                if path.is_dir() {
+                    std::fs::remove_dir_all(&path).map_err(io(&path))?;
+                } else {
+                    std::fs::remove_file(&path).map_err(io(&path))?;
+                }
             }
         }
     }
@@ -267,6 +299,57 @@ pub fn read_meta(dir: &Path) -> Result<CheckpointMeta, CheckpointError> {
         });
     }
     Ok(meta)
+}
+
+/// Reads a checkpoint's meta and checks every file against its recorded
+/// checksum: a torn (truncated) or bit-flipped checkpoint is an error that
+/// names the file.
+pub fn verify(dir: &Path) -> Result<CheckpointMeta, CheckpointError> {
+    let meta = read_meta(dir)?;
+    for (name, want) in &meta.checksums {
+        let path = dir.join(name);
+        let bytes = std::fs::read(&path).map_err(|e| CheckpointError::Invalid {
+            path: dir.to_owned(),
+            why: format!("{name}: {e}"),
+        })?;
+        let got = crc32fast::hash(&bytes);
+        if got != *want {
+            return Err(CheckpointError::Invalid {
+                path: dir.to_owned(),
+                why: format!(
+                    "{name}: checksum {got:08x}, recorded {want:08x} (torn or corrupt, {} bytes)",
+                    bytes.len()
+                ),
+            });
+        }
+    }
+    Ok(meta)
+}
+
+/// The newest checkpoint of `run_dir` that verifies, skipping damaged ones
+/// with a warning that names them; `Ok(None)` when there is none at all, an
+/// error when every one is damaged.
+pub fn latest_intact(run_dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
+    let all = list(run_dir);
+    let mut damaged = Vec::new();
+    for (_, path) in all.iter().rev() {
+        match verify(path) {
+            Ok(_) => return Ok(Some(path.clone())),
+            Err(err) => {
+                tracing::warn!(checkpoint = %path.display(), error = %err, "skipping a damaged checkpoint");
+                eprintln!("warning: skipping damaged checkpoint {err}");
+                damaged.push(err.to_string());
+            }
+        }
+    }
+    if damaged.is_empty() {
+        Ok(None)
+    } else {
+        Err(CheckpointError::Invalid {
+            path: run_dir.to_owned(),
+            why: format!("no intact checkpoint: {}", damaged.join("; ")),
+        })
+    }
 }
 
 /// The fields whose values differ between a checkpoint's training config
@@ -319,7 +402,7 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<CheckpointMeta, Checkpo
         path: dir.to_owned(),
         why,
     };
-    let meta = read_meta(dir)?;
+    let meta = verify(dir)?;
     let cfg_path = dir.join("config.toml");
     let text = std::fs::read_to_string(&cfg_path).map_err(io(&cfg_path))?;
     let mut saved: crate::config::TrainConfig =

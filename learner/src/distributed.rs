@@ -343,7 +343,7 @@ fn build_learner(
     let mut learner = Learner::new(cfg.clone(), device)?;
     let mut run_id = fresh_run_id(cfg);
     if opts.resume {
-        match checkpoint::latest(run_dir) {
+        match checkpoint::latest_intact(run_dir)? {
             Some(dir) => {
                 let meta = checkpoint::load(&dir, &mut learner)
                     .with_context(|| format!("resuming from {}", dir.display()))?;
@@ -529,6 +529,7 @@ impl Trainer {
             let started = Instant::now();
             rec.record(learner, &train_returns, &stats)?;
             times.eval += started.elapsed().as_secs_f64();
+            m.set_checkpoint_failures(rec.checkpoint_failures());
             if let Some(e) = rec.headline() {
                 for (k, r) in e.returns.iter().enumerate() {
                     m.set_eval_return(k as u32 + 1, *r);

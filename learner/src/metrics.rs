@@ -21,6 +21,7 @@
 //! | `bimrl_handshakes_total` | counter | handshakes answered |
 //! | `bimrl_weight_fetches_total` | counter | `GetWeights` calls served |
 //! | `bimrl_updates_skipped_total{reason}` | counter | optimiser steps skipped for a non-finite `loss` or `gradient` |
+//! | `bimrl_checkpoint_failures_total` | counter | periodic checkpoints that could not be written (training went on; older checkpoints stay) |
 //! | `bimrl_policy_lag` | histogram | versions between the weights that acted a task and the learner's when it trained on it, per trained task |
 //! | `bimrl_diagnostic{name}` | gauge | the latest update's diagnostics, named as the `metrics.csv` columns (`trainer::STAT_COLUMNS`): `bonus_mean`, `bonus_share`, `hebb_w_max_abs`, `hebb_w_norm`, `hebb_attention`, `belief_kl_ep1`…`belief_kl_ep4`, `policy_lag_min/mean/max`, `clipfrac_lag0`…`clipfrac_lag4plus`, `lr_policy`, `lr_model`, `updates_skipped`, `share_*` (each loss term's share of the total) |
 //!
@@ -71,6 +72,7 @@ pub struct Metrics {
     handshakes_total: AtomicU64,
     weight_fetches_total: AtomicU64,
     updates_skipped: Mutex<BTreeMap<&'static str, u64>>,
+    checkpoint_failures: AtomicU64,
     diagnostics: Mutex<BTreeMap<&'static str, f64>>,
     policy_lag: Mutex<LagHistogram>,
 }
@@ -149,6 +151,11 @@ impl Metrics {
         if n > 0 {
             *lock(&self.updates_skipped).entry(reason).or_insert(0) += n;
         }
+    }
+
+    /// Sets the count of checkpoints that could not be written.
+    pub fn set_checkpoint_failures(&self, n: u64) {
+        self.checkpoint_failures.store(n, Ordering::Relaxed);
     }
 
     /// Sets the diagnostic `name` (a `metrics.csv` column name).
@@ -349,6 +356,12 @@ impl Metrics {
             "bimrl_weight_fetches_total",
             "Weight downloads served.",
             load(&self.weight_fetches_total),
+        );
+        counter(
+            &mut out,
+            "bimrl_checkpoint_failures_total",
+            "Periodic checkpoints that could not be written.",
+            load(&self.checkpoint_failures),
         );
         let _ = writeln!(
             out,

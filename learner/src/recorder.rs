@@ -10,7 +10,7 @@ use std::fs::{File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use common::minigrid::{lookup, EnvSpec};
 use tch::Device;
 
@@ -55,6 +55,7 @@ pub struct RunRecorder {
     wall_before: f64,
     started: std::time::Instant,
     frames_at_start: u64,
+    checkpoint_failures: u64,
 }
 
 impl RunRecorder {
@@ -109,7 +110,14 @@ impl RunRecorder {
             wall_before,
             started: std::time::Instant::now(),
             frames_at_start: learner.frames,
+            checkpoint_failures: 0,
         })
+    }
+
+    /// Periodic checkpoints that could not be written (since this process
+    /// started).
+    pub fn checkpoint_failures(&self) -> u64 {
+        self.checkpoint_failures
     }
 
     /// Frames per second of this process's training so far.
@@ -195,7 +203,12 @@ impl RunRecorder {
         )?;
         self.csv.flush()?;
         if self.checkpoints.every > 0 && learner.updates % self.checkpoints.every == 0 {
-            self.checkpoint(learner)?;
+            // A failed write (disk full, I/O error) leaves the older
+            // checkpoints as they were; training goes on.
+            if let Err(err) = self.checkpoint(learner) {
+                self.checkpoint_failures += 1;
+                tracing::warn!(error = %format!("{err:#}"), failures = self.checkpoint_failures, "checkpoint not written; training goes on");
+            }
         }
         Ok(ran)
     }
@@ -265,6 +278,13 @@ fn open_csv(path: &Path, resumed: bool, header: &str, updates: u64) -> Result<Fi
     if resumed && path.is_file() {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        if text.lines().next() != Some(header) {
+            bail!(
+                "{} has other columns than this build writes (written by another version): \
+                 move it away or start a new run dir",
+                path.display()
+            );
+        }
         let kept: Vec<&str> = text
             .lines()
             .enumerate()
@@ -380,6 +400,50 @@ mod tests {
         lines
             .map(|l| l.split(',').nth(col).expect("cell").to_owned())
             .collect()
+    }
+
+    #[test]
+    fn a_checkpoint_that_cannot_be_written_is_counted_and_training_goes_on() {
+        let dir = std::env::temp_dir().join(format!("bimrl-ckpt-fail-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        // Update 2's checkpoint write fails (as on a full disk), after its
+        // temporary dir was made.
+        checkpoint::FAIL_SAVE_AT.with(|f| f.set(Some(2)));
+        let opts = InProcessOptions {
+            resume: false,
+            checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+        };
+        let done = train_in_process(tiny(1500), &dir, Device::Cpu, &opts, |_| {});
+        checkpoint::FAIL_SAVE_AT.with(|f| f.set(None));
+        let done = done.expect("runs");
+        assert!(done.updates >= 3, "{} updates", done.updates);
+        let kept: Vec<u64> = checkpoint::list(&dir).iter().map(|(u, _)| *u).collect();
+        assert!(
+            !kept.contains(&2) && kept.contains(&1) && kept.contains(&3),
+            "{kept:?}"
+        );
+        assert!(dir.join(FINAL_EVAL_FILE).is_file());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_resumed_run_refuses_csvs_of_other_columns() {
+        let dir = std::env::temp_dir().join(format!("bimrl-csv-cols-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let opts = InProcessOptions {
+            resume: true,
+            checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+        };
+        let first = train_in_process(tiny(800), &dir, Device::Cpu, &opts, |_| {}).expect("run");
+        let csv = dir.join("metrics.csv");
+        let text = std::fs::read_to_string(&csv).expect("csv");
+        std::fs::write(&csv, text.replacen("frames,", "frames,old_column,", 1)).expect("edit");
+        let err = train_in_process(tiny(first.frames + 1), &dir, Device::Cpu, &opts, |_| {})
+            .err()
+            .map(|e| format!("{e:#}"))
+            .unwrap_or_default();
+        assert!(err.contains("other columns"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -308,7 +308,6 @@ pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
     let spec = StudySpec::load(spec_path)?;
     let base = spec_path.parent().unwrap_or(Path::new("."));
     let out = base.join(&spec.out_dir);
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let runs = spec.runs();
     let jobs = opts
         .jobs
@@ -340,6 +339,7 @@ pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
         print!("{}", table(&runs, &states, &out, None));
         return Ok(());
     }
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()

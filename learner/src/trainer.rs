@@ -170,7 +170,7 @@ pub fn train_in_process(
     let mut learner = Learner::new(cfg.clone(), device)?;
     let mut run_id = format!("{}-{}-in-process", cfg.run.variant, cfg.run.env_id);
     if opts.resume {
-        if let Some(dir) = checkpoint::latest(run_dir) {
+        if let Some(dir) = checkpoint::latest_intact(run_dir)? {
             let meta = checkpoint::load(&dir, &mut learner)
                 .with_context(|| format!("resuming from {}", dir.display()))?;
             run_id = meta.run_id;

@@ -150,3 +150,60 @@ fn tmp_dirs_are_ignored_and_only_the_newest_are_kept() {
     assert!(!dir.join("ckpt-99.tmp").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn resume_skips_torn_and_bit_flipped_checkpoints_and_refuses_when_none_is_intact() {
+    let cfg = config("rl2");
+    let learner = trained(&cfg);
+    let dir = std::env::temp_dir().join(format!("bimrl-ckpt-torn-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut l = learner;
+    let mut paths = Vec::new();
+    for _ in 0..3 {
+        paths.push(save(&l, "run-t", &dir, 5).expect("saves"));
+        l.updates += 1;
+    }
+    let meta = learner::checkpoint::read_meta(&paths[2]).expect("meta");
+    assert!(
+        meta.checksums.contains_key("buffer.bin")
+            && meta.checksums.contains_key("agent.safetensors"),
+        "{:?}",
+        meta.checksums
+    );
+    assert_eq!(
+        learner::checkpoint::latest_intact(&dir).expect("ok"),
+        Some(paths[2].clone())
+    );
+    // Newest torn (truncated buffer), the one before bit-flipped: the oldest wins.
+    let buffer = paths[2].join("buffer.bin");
+    let bytes = std::fs::read(&buffer).expect("read");
+    std::fs::write(&buffer, &bytes[..bytes.len() / 2]).expect("truncate");
+    let weights = paths[1].join("agent.safetensors");
+    let mut w = std::fs::read(&weights).expect("read");
+    let mid = w.len() / 2;
+    w[mid] ^= 0x10;
+    std::fs::write(&weights, &w).expect("flip");
+    assert_eq!(
+        learner::checkpoint::latest_intact(&dir).expect("ok"),
+        Some(paths[0].clone())
+    );
+    let err = load(
+        &paths[2],
+        &mut Learner::new(cfg.clone(), Device::Cpu).expect("learner"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("buffer.bin") && err.contains("torn or corrupt"),
+        "{err}"
+    );
+    let mut fresh = Learner::new(cfg.clone(), Device::Cpu).expect("learner");
+    load(&paths[0], &mut fresh).expect("the intact one loads");
+    // Every one damaged: refused, naming them.
+    std::fs::write(paths[0].join("config.toml"), "garbage").expect("damage");
+    let err = learner::checkpoint::latest_intact(&dir)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no intact checkpoint"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
