@@ -11,6 +11,7 @@
 //! and `learner::service`.
 
 pub mod convert;
+pub mod fuzz;
 pub mod weights;
 
 pub use convert::{RunInfo, TrajectoryShape, WireError};
