@@ -22,11 +22,15 @@ fn compile_wire_contract() {
     // script) keeps any system protoc out of the picture.
     std::env::set_var("PROTOC", protoc);
     println!("cargo:rerun-if-changed={}", proto_file.display());
+    let out_dir =
+        std::path::PathBuf::from(std::env::var_os("OUT_DIR").expect("cargo sets OUT_DIR"));
     tonic_prost_build::configure()
         // Image and weight payloads become `bytes::Bytes`: decoding slices
         // the received buffer instead of copying it, and the learner cuts
         // weight chunks out of one shared blob without copies.
         .bytes(".rl.v1")
+        // The encoded descriptors, for gRPC server reflection.
+        .file_descriptor_set_path(out_dir.join("rl_v1_descriptor.bin"))
         .compile_protos(&[proto_file], &[proto_root])
         .expect("compiling proto/rl/v1/actor_learner.proto");
 }

@@ -247,10 +247,14 @@ pub enum ServeError {
     /// tonic failed (TLS setup or the accept loop).
     #[error("gRPC transport error")]
     Transport(#[from] tonic::transport::Error),
+    /// The reflection service could not be built from the descriptors.
+    #[error("gRPC reflection: {0}")]
+    Reflection(String),
 }
 
-/// Serves the ActorLearner service and `grpc.health.v1` on `listener`
-/// until `shutdown` completes.
+/// Serves the ActorLearner service, `grpc.health.v1` (open) and server
+/// reflection (`grpc.reflection.v1`, behind the same token as the service)
+/// on `listener` until `shutdown` completes.
 ///
 /// On shutdown: health turns NOT_SERVING, open trajectory and watch streams
 /// end with OK (actors reconnect with backoff), and connections get
@@ -274,7 +278,13 @@ pub async fn serve(
     let grpc = ActorLearnerServer::new(service)
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
-    let grpc = InterceptedService::new(grpc, auth);
+    let grpc = InterceptedService::new(grpc, auth.clone());
+    // Reflection describes the service, so it answers under the same token.
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServeError::Reflection(e.to_string()))?;
+    let reflection = InterceptedService::new(reflection, auth);
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_serving::<ActorLearnerServer<LearnerService>>()
@@ -315,6 +325,7 @@ pub async fn serve(
     let server = builder
         .add_service(health_service)
         .add_service(grpc)
+        .add_service(reflection)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
     let grace = async {
         match fired_rx.await {

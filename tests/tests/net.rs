@@ -325,3 +325,64 @@ async fn reconnects_use_a_new_incarnation_and_drop_the_old_session() {
     assert_eq!(backoff.attempt(), 1);
     learner.stop().await;
 }
+
+/// One `ListServices` reflection request, with `token` as bearer (or none).
+fn list_services(
+    token: Option<&str>,
+) -> tonic::Request<
+    tokio_stream::Iter<std::vec::IntoIter<tonic_reflection::pb::v1::ServerReflectionRequest>>,
+> {
+    use tonic_reflection::pb::v1::{
+        server_reflection_request::MessageRequest, ServerReflectionRequest,
+    };
+    let mut req = tonic::Request::new(tokio_stream::iter(vec![ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    }]));
+    if let Some(t) = token {
+        req.metadata_mut().insert(
+            "authorization",
+            format!("Bearer {t}").parse().expect("ascii"),
+        );
+    }
+    req
+}
+
+#[tokio::test]
+async fn reflection_describes_the_service_to_token_holders_only() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    let learner = start(4, None).await;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", learner.addr))
+        .expect("endpoint")
+        .connect()
+        .await
+        .expect("connects");
+    let mut client = ServerReflectionClient::new(channel);
+    let mut replies = tokio::time::timeout(
+        LIMIT,
+        client.server_reflection_info(list_services(Some(TOKEN))),
+    )
+    .await
+    .expect("in time")
+    .expect("answers")
+    .into_inner();
+    let reply = replies
+        .message()
+        .await
+        .expect("a reply")
+        .expect("one message");
+    match reply.message_response {
+        Some(MessageResponse::ListServicesResponse(list)) => {
+            let names: Vec<&str> = list.service.iter().map(|s| s.name.as_str()).collect();
+            assert!(names.contains(&"rl.v1.ActorLearner"), "{names:?}");
+        }
+        other => panic!("not a service list: {other:?}"),
+    }
+    let status = client
+        .server_reflection_info(list_services(None))
+        .await
+        .expect_err("no token");
+    assert_eq!(status.code(), tonic::Code::Unauthenticated);
+    learner.stop().await;
+}

@@ -23,6 +23,11 @@ pub use weights::{WeightsAssembler, WeightsChunks, WeightsError};
 #[allow(missing_docs, clippy::all, clippy::pedantic)]
 pub mod pb {
     tonic::include_proto!("rl.v1");
+
+    /// The encoded `FileDescriptorSet` of the contract, for gRPC server
+    /// reflection (`grpcurl list` / `describe`).
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/rl_v1_descriptor.bin"));
 }
 
 /// Version of the wire protocol spoken by this build; bumped whenever the
