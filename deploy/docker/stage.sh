@@ -30,6 +30,9 @@
 #         cannot see. Requires a binary that really links libtorch_cuda: tch's
 #         build leaves it out when the linker's --as-needed drops it (then
 #         `--device cuda` cannot work), and this script fails loudly if so.
+#         Builds on a machine with an NVIDIA driver link it by themselves;
+#         elsewhere build with `BIMRL_LINK_CUDA=1 cargo build --release -p learner`
+#         (common/build_rpath.rs).
 #
 # Usage: deploy/docker/stage.sh [--variant cpu|cuda] [--bin NAME|PATH]...
 #                               [--out DIR] [--no-strip]
