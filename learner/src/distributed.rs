@@ -15,7 +15,7 @@
 //! update in progress (a half-collected batch is dropped), writes the final
 //! checkpoint and returns; then the service turns NOT_SERVING, ends its
 //! streams and the process exits 0. Reaching the frame budget takes the same
-//! path. A second signal exits at once (130).
+//! path. A second signal (2 s or more after the first) exits at once (130).
 //!
 //! Versions: the policy version is `Learner::updates`, which checkpoints
 //! restore, so versions stay monotonic across a stop and `--resume`.
@@ -144,7 +144,8 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
-/// Sets the stop flag on SIGINT or SIGTERM; a second signal exits at once.
+/// Sets the stop flag on SIGINT or SIGTERM; a second signal at least 2 s
+/// later exits at once.
 async fn handle_signals(stop: Arc<watch::Sender<bool>>) {
     #[cfg(unix)]
     let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
@@ -154,7 +155,12 @@ async fn handle_signals(stop: Arc<watch::Sender<bool>>) {
             return;
         }
     };
-    for count in 0.. {
+    // A terminal's Ctrl-C reaches the whole process group, and a wrapper
+    // script forwarding it sends a second signal right after: repeats within
+    // this window are the same stop request, not an impatient second one.
+    const SAME_REQUEST: Duration = Duration::from_secs(2);
+    let mut first: Option<Instant> = None;
+    loop {
         #[cfg(unix)]
         let signalled = tokio::select! {
             res = tokio::signal::ctrl_c() => res.is_ok(),
@@ -165,10 +171,14 @@ async fn handle_signals(stop: Arc<watch::Sender<bool>>) {
         if !signalled {
             return;
         }
-        if count > 0 {
+        if let Some(at) = first {
+            if at.elapsed() < SAME_REQUEST {
+                continue;
+            }
             eprintln!("second signal: exiting without a final checkpoint");
             std::process::exit(130);
         }
+        first = Some(Instant::now());
         tracing::info!("signal received: finishing the current update, then checkpointing");
         let _ = stop.send(true);
     }
