@@ -27,6 +27,9 @@ fn main() -> anyhow::Result<()> {
     let mut play = Lockstep::new(spec, 4, &seeds);
     let mut state = agent.model.initial_state(n as i64, Device::Cpu);
     let amax = |t: &Tensor| t.abs().max().double_value(&[]);
+    // How often each action is the argmax: a policy stuck on one action
+    // shows here (greedy evaluations that time out).
+    let mut chosen = [0u64; 7];
     for step in 0.. {
         if play.finished() {
             break;
@@ -63,7 +66,20 @@ fn main() -> anyhow::Result<()> {
             .into_iter()
             .map(|a| Action::from_index(a as usize).expect("policy samples 0..7"))
             .collect();
+        for a in &actions {
+            chosen[*a as usize] += 1;
+        }
         play.step(&actions);
     }
+    let total = chosen.iter().sum::<u64>().max(1) as f64;
+    let shares: Vec<String> = chosen
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| format!("{i}:{:.2}", c as f64 / total))
+        .collect();
+    println!(
+        "greedy action shares (0 left, 1 right, 2 forward, 3 pickup, 4 drop, 5 toggle, 6 done): {}",
+        shares.join(" ")
+    );
     Ok(())
 }
