@@ -122,3 +122,55 @@ pub fn eval_csv_row(frames: u64, updates: u64, mode: &str, e: &EvalResult) -> St
     }
     row
 }
+
+/// One row of an evaluation CSV: what [`eval_csv_row`] wrote.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalRow {
+    /// Frames at the evaluation.
+    pub frames: u64,
+    /// Updates at the evaluation.
+    pub updates: u64,
+    /// `greedy` or `sampled`.
+    pub mode: String,
+    /// Tasks evaluated.
+    pub tasks: usize,
+    /// Mean return per episode.
+    pub returns: Vec<f64>,
+    /// Success rate per episode.
+    pub success: Vec<f64>,
+    /// Mean length per episode.
+    pub lengths: Vec<f64>,
+}
+
+impl EvalRow {
+    /// Parses one data row of a CSV of `episodes` episodes (`None` when
+    /// malformed, e.g. a line torn by a crash).
+    pub fn parse(line: &str, episodes: usize) -> Option<EvalRow> {
+        let f: Vec<&str> = line.split(',').collect();
+        let nums = |from: usize| -> Option<Vec<f64>> {
+            f.get(from..from + episodes)?
+                .iter()
+                .map(|x| x.parse().ok())
+                .collect()
+        };
+        Some(EvalRow {
+            frames: f.first()?.parse().ok()?,
+            updates: f.get(1)?.parse().ok()?,
+            mode: (*f.get(2)?).to_owned(),
+            tasks: f.get(3)?.parse().ok()?,
+            returns: nums(4)?,
+            success: nums(4 + episodes)?,
+            lengths: nums(4 + 2 * episodes)?,
+        })
+    }
+
+    /// The evaluation it records.
+    pub fn result(&self) -> EvalResult {
+        EvalResult {
+            returns: self.returns.clone(),
+            success: self.success.clone(),
+            lengths: self.lengths.clone(),
+            tasks: self.tasks,
+        }
+    }
+}

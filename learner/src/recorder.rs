@@ -16,7 +16,7 @@ use tch::Device;
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
-use crate::eval::{eval_csv_header, eval_csv_row, evaluate_pair, EvalPair, EvalResult};
+use crate::eval::{eval_csv_header, eval_csv_row, evaluate_pair, EvalPair, EvalResult, EvalRow};
 use crate::trainer::{csv_header, write_csv_row, CurvePoint};
 use crate::update::{Learner, UpdateStats};
 
@@ -334,41 +334,23 @@ fn read_curve(path: &Path, updates: u64, episodes: usize) -> Vec<CurvePoint> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Vec::new();
     };
-    let parse = |line: &str| -> Option<(u64, u64, String, EvalResult)> {
-        let f: Vec<&str> = line.split(',').collect();
-        let nums = |from: usize| -> Option<Vec<f64>> {
-            f.get(from..from + episodes)?
-                .iter()
-                .map(|x| x.parse().ok())
-                .collect()
-        };
-        Some((
-            f.first()?.parse().ok()?,
-            f.get(1)?.parse().ok()?,
-            (*f.get(2)?).to_owned(),
-            EvalResult {
-                tasks: f.get(3)?.parse().ok()?,
-                returns: nums(4)?,
-                success: nums(4 + episodes)?,
-                lengths: nums(4 + 2 * episodes)?,
-            },
-        ))
-    };
     let mut curve: Vec<CurvePoint> = Vec::new();
-    for (frames, u, mode, r) in text.lines().skip(1).filter_map(parse) {
-        if u > updates {
-            continue;
-        }
-        match mode.as_str() {
+    // Torn lines (a crash mid-write) are skipped.
+    let rows = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| EvalRow::parse(l, episodes));
+    for row in rows.filter(|r| r.updates <= updates) {
+        match row.mode.as_str() {
             "greedy" => curve.push(CurvePoint {
-                frames,
-                updates: u,
-                eval: r.clone(),
-                sampled: r,
+                frames: row.frames,
+                updates: row.updates,
+                eval: row.result(),
+                sampled: row.result(),
             }),
             "sampled" => {
-                if let Some(p) = curve.last_mut().filter(|p| p.updates == u) {
-                    p.sampled = r;
+                if let Some(p) = curve.last_mut().filter(|p| p.updates == row.updates) {
+                    p.sampled = row.result();
                 }
             }
             _ => {}

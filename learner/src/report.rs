@@ -14,51 +14,27 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
+use crate::eval::EvalRow;
 use crate::plot::{line_chart, Series, PALETTE};
 use crate::recorder::FINAL_EVAL_FILE;
 use crate::study::{short_task, StudyRun, StudySpec};
 
-/// One evaluation row (greedy or sampled) of `eval.csv` / `final_eval.csv`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct EvalRow {
-    /// Frames at the evaluation.
-    pub frames: u64,
-    /// `greedy` or `sampled`.
-    pub mode: String,
-    /// Tasks evaluated.
-    pub tasks: usize,
-    /// Mean return per episode.
-    pub returns: Vec<f64>,
-    /// Success rate per episode.
-    pub success: Vec<f64>,
-    /// Mean length per episode.
-    pub lengths: Vec<f64>,
-}
-
-/// Parses an evaluation CSV (header `frames,updates,mode,tasks,return_ep1..`).
+/// Parses an evaluation CSV (header `frames,updates,mode,tasks,return_ep1..`);
+/// a malformed row is an error naming it.
 pub fn read_eval_csv(path: &Path) -> Result<Vec<EvalRow>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let episodes = header.iter().filter(|c| c.starts_with("return_ep")).count();
-    let mut rows = Vec::new();
-    for (n, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let f: Vec<&str> = line.split(',').collect();
-        let bad = || anyhow::anyhow!("{}: malformed row {}", path.display(), n + 2);
-        let num =
-            |i: usize| -> Result<f64> { f.get(i).ok_or_else(bad)?.parse().map_err(|_| bad()) };
-        let nums = |from: usize| -> Result<Vec<f64>> { (from..from + episodes).map(num).collect() };
-        rows.push(EvalRow {
-            frames: num(0)? as u64,
-            mode: (*f.get(2).ok_or_else(bad)?).to_owned(),
-            tasks: num(3)? as usize,
-            returns: nums(4)?,
-            success: nums(4 + episodes)?,
-            lengths: nums(4 + 2 * episodes)?,
-        });
-    }
-    Ok(rows)
+    lines
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, line)| {
+            EvalRow::parse(line, episodes)
+                .ok_or_else(|| anyhow::anyhow!("{}: malformed row {}", path.display(), n + 2))
+        })
+        .collect()
 }
 
 /// What the report reads of one run.
@@ -460,6 +436,7 @@ mod tests {
     fn row(frames: u64, r4: f64, s4: f64) -> EvalRow {
         EvalRow {
             frames,
+            updates: 0,
             mode: "greedy".into(),
             tasks: 4,
             returns: vec![0.0, 0.0, 0.0, r4],

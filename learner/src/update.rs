@@ -92,9 +92,8 @@ pub enum LearnerError {
     NonFiniteWeights(String),
 }
 
-/// Policy-lag buckets of the clip-fraction-by-lag statistics (the last one
-/// is "this many or more").
-const LAG_BUCKETS: [&str; 5] = ["0", "1", "2", "3", "4+"];
+/// Per policy-lag bucket (0, 1, 2, 3, 4 or more versions): clipped steps
+/// and all steps, summed over minibatches.
 const LAG_CLIPPED: [&str; 5] = [
     "lagclip/clipped/0",
     "lagclip/clipped/1",
@@ -109,7 +108,7 @@ const LAG_STEPS: [&str; 5] = [
     "lagclip/steps/3",
     "lagclip/steps/4+",
 ];
-/// The clip fraction of tasks acted `LAG_BUCKETS[i]` versions ago.
+/// The clip fraction of tasks acted 0, 1, 2, 3 and 4 or more versions ago.
 pub const CLIPFRAC_BY_LAG: [&str; 5] = [
     "clipfrac_lag/0",
     "clipfrac_lag/1",
@@ -604,7 +603,7 @@ impl Learner {
         for (k, v) in &sums {
             stats.insert(k, v / count);
         }
-        for i in 0..LAG_BUCKETS.len() {
+        for i in 0..CLIPFRAC_BY_LAG.len() {
             let steps = sums.get(LAG_STEPS[i]).copied().unwrap_or(0.0);
             let clipped = sums.get(LAG_CLIPPED[i]).copied().unwrap_or(0.0);
             stats.remove(LAG_STEPS[i]);
@@ -698,7 +697,7 @@ impl Learner {
         // Clip fraction by the policy lag of each task (current tasks only).
         let lag_of = |i: usize| {
             (self.updates.saturating_sub(tasks[i].policy_version) as usize)
-                .min(LAG_BUCKETS.len() - 1)
+                .min(CLIPFRAC_BY_LAG.len() - 1)
         };
         let clipped = tch::no_grad(|| {
             let ratio = (&logp - &batch.behaviour_log_probs).exp();
