@@ -17,7 +17,7 @@ tools=${BIMRL_REF_TOOLS:-$BIMRL_ROOT/../shared/tools}
 bash scripts/setup.sh >/dev/null
 # The venvs may be new: recompute the paths that env.sh derives from them.
 source scripts/env.sh
-cargo build --release --quiet -p common --bin minigrid
+cargo build --release --quiet -p minigrid --bin minigrid
 bin=$CARGO_TARGET_DIR/release/minigrid
 printf '%-30s %14s %14s %9s\n' env "python steps/s" "rust steps/s" ratio
 for id in "${envs[@]}"; do

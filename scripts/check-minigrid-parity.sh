@@ -27,7 +27,7 @@ fi
 bash scripts/setup.sh >/dev/null
 # The venvs may be new: recompute the paths that env.sh derives from them.
 source scripts/env.sh
-cargo build --quiet -p common --bin minigrid
+cargo build --quiet -p minigrid --bin minigrid
 bin=$CARGO_TARGET_DIR/debug/minigrid
 [[ -n $envs ]] || envs=$("$bin" list | awk '{print $1}' | paste -sd,)
 work=$(mktemp -d)

@@ -10,9 +10,9 @@ bash scripts/setup.sh
 source scripts/env.sh
 tools=${BIMRL_REF_TOOLS:-$BIMRL_ROOT/../shared/tools}
 py=$BIMRL_REF_VENV/bin/python
-out=common/tests/fixtures
+out=minigrid/tests/fixtures
 envs=$("$CARGO_TARGET_DIR/debug/minigrid" list 2>/dev/null | awk '{print $1}' | grep -v SpecZoo | paste -sd, ||
-    cargo run --quiet -p common --bin minigrid -- list | awk '{print $1}' | grep -v SpecZoo | paste -sd,)
+    cargo run --quiet -p minigrid --bin minigrid -- list | awk '{print $1}' | grep -v SpecZoo | paste -sd,)
 "$py" "$tools/minigrid_ref_dump.py" --out "$out/minigrid/random" --seeds 0-19 --steps 200 \
     --envs "$envs,SpecZoo-9x9" --zoo-seeds 0-199
 "$py" "$tools/minigrid_ref_dump.py" --policy planner --noise-pct 10 --out "$out/minigrid/planner" \

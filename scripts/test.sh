@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The project's test command: sets up what is missing (idempotent), then runs
-# formatting and lint checks, every Rust test of the workspace, a parity
-# check of the MiniGrid engine against the Python reference on seeds that the
-# committed fixtures never used, the offline Kubernetes manifest validation,
-# and the docker-compose cluster test when a Docker engine is available.
+# formatting and lint checks, every Rust test of the workspace, the engine
+# crate's dependency boundary, a parity check of the MiniGrid engine against
+# the Python reference on seeds that the committed fixtures never used, the
+# offline Kubernetes manifest validation, and the docker-compose cluster test
+# when a Docker engine is available.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
@@ -18,6 +19,18 @@ echo "[test] cargo clippy (warnings are errors)"
 cargo clippy --workspace --all-targets --quiet -- -D warnings
 echo "[test] cargo test"
 cargo test --workspace
+echo "[test] the engine crate depends on nothing of ours, on neither tch nor tonic, and links no libtorch"
+engine_deps=$(cargo tree -p minigrid --edges normal,build --prefix none | awk '{print $1}' | sort -u)
+banned=$(grep -Ex 'common|actor|learner|integration-tests|tch|torch-sys|tonic.*|prost.*|rustls.*' <<<"$engine_deps" || true)
+if [[ -n $banned ]]; then
+    echo "[test] minigrid must not depend on: $(paste -sd' ' <<<"$banned")" >&2
+    exit 1
+fi
+cargo build --quiet -p minigrid --bin minigrid
+if ldd "$CARGO_TARGET_DIR/debug/minigrid" | grep -E 'libtorch|libc10|libssl|libcrypto'; then
+    echo "[test] the minigrid binary links the libraries above" >&2
+    exit 1
+fi
 echo "[test] MiniGrid parity on unseen seeds against the Python reference"
 bash scripts/check-minigrid-parity.sh --seeds 1000-1005 --steps 120
 echo "[test] Kubernetes manifests: render both overlays and validate against the API schemas"

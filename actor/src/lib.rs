@@ -45,9 +45,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use common::minigrid::lookup;
 use common::model::Agent;
 use common::sampler::{Sampler, SeedStream};
+use minigrid::lookup;
 use tch::Device;
 use tokio::sync::watch;
 

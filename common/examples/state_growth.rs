@@ -7,9 +7,9 @@
 
 use std::path::Path;
 
-use common::minigrid::{lookup, Action};
 use common::model::Agent;
 use common::sampler::{Lockstep, EVAL_SEED_BASE};
+use minigrid::{lookup, Action};
 use tch::{Device, Tensor};
 
 fn main() -> anyhow::Result<()> {

@@ -1,20 +1,23 @@
-//! What actors and the learner both execute.
+//! What actors and the learner both execute, on top of the MiniGrid engine
+//! (the `minigrid` crate).
 //!
 //! # Layout
-//! - [`minigrid`]: the seed-exact MiniGrid engine and the meta-RL task
-//!   wrapper (no tch, no IO).
 //! - [`model`]: the BIMRL agent and its baselines in tch.
 //! - [`rollout`]: plain whole-task trajectory types shared by actors and learner.
 //! - [`sampler`]: N env slots stepped through batched `act`, emitting whole tasks.
-//! - [`torch_smoke`]: a minimal libtorch check that proves the link works.
 //! - [`wire`]: the protobuf contract and its checked conversions (no IO).
 //!
-//! Architecture Invariant: `common` depends on no other crate of this
-//! workspace; `actor` and `learner` depend on it, never on each other.
+//! Architecture Invariant: of this workspace, `common` depends on the engine
+//! crate `minigrid` alone; `actor` and `learner` depend on both, never on
+//! each other.
 
-pub mod minigrid;
 pub mod model;
 pub mod rollout;
 pub mod sampler;
-pub mod torch_smoke;
 pub mod wire;
+
+/// The engine crate, re-exported for the two modules that still name it
+/// `common::minigrid` / `crate::minigrid` (`model::tests` and the learner's
+/// `update`, both under concurrent edit when the engine moved out). New code
+/// names `minigrid` directly; this line goes once those two files do too.
+pub use minigrid;

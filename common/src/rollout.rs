@@ -3,8 +3,8 @@
 //! produced it. No tensors and no wire types here: `wire` converts these to
 //! and from protobuf, the learner batches them into tensors.
 
-use crate::minigrid::Action;
-use crate::minigrid::IMAGE_LEN;
+use minigrid::Action;
+use minigrid::IMAGE_LEN;
 
 /// Monotonic version of the policy weights (bumped by every learner update).
 pub type PolicyVersion = u64;

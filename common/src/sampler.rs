@@ -9,9 +9,9 @@
 
 use tch::{Device, Kind, Tensor};
 
-use crate::minigrid::{Action, EnvSpec, MetaTask, IMAGE_LEN};
 use crate::model::{ActError, Model, RecurrentState, SequenceInputs, OBS_DIM};
 use crate::rollout::{PolicyVersion, TaskTrajectory};
+use minigrid::{Action, EnvSpec, MetaTask, IMAGE_LEN};
 
 /// Where task seeds come from: `start, start + stride, …` (training and
 /// evaluation streams are disjoint by construction of their starts).
@@ -452,7 +452,7 @@ impl Lockstep {
 /// the model), not the reset episode's first one: as in VariBAD's BAMDP
 /// wrapper, the env has already been reset and the action chosen on the
 /// terminal observation is the new episode's first (bimrl-spec.md D20).
-fn agent_view<'t>(task: &'t MetaTask, rec: Option<&Recording>) -> &'t crate::minigrid::Observation {
+fn agent_view<'t>(task: &'t MetaTask, rec: Option<&Recording>) -> &'t minigrid::Observation {
     match rec {
         Some(rec) if rec.episode_start && !rec.task_start => task.terminal_observation(),
         _ => task.observation(),
@@ -462,8 +462,8 @@ fn agent_view<'t>(task: &'t MetaTask, rec: Option<&Recording>) -> &'t crate::min
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::minigrid::{lookup, MiniGridEnv};
     use crate::model::{Agent, ModelConfig};
+    use minigrid::{lookup, MiniGridEnv};
 
     /// Replays every recorded task on a fresh env: each record's image must be
     /// what the agent really saw (the terminal observation at an episode

@@ -5,10 +5,10 @@
 
 use std::time::Instant;
 
-use common::minigrid::lookup;
 use common::sampler::{Sampler, SeedStream};
 use learner::config::TrainConfig;
 use learner::update::Learner;
+use minigrid::lookup;
 use tch::Device;
 
 fn peak_rss_mib() -> f64 {

@@ -4,9 +4,9 @@
 
 use std::path::Path;
 
-use common::minigrid::lookup;
 use common::model::Agent;
 use learner::eval::evaluate;
+use minigrid::lookup;
 use tch::Device;
 
 fn main() -> anyhow::Result<()> {

@@ -3,9 +3,9 @@
 //! reward, episode and task starts, latent noise) and the targets the losses
 //! need (next observations including terminal ones, validity masks).
 
-use common::minigrid::IMAGE_LEN;
 use common::model::{SequenceInputs, OBS_DIM};
 use common::rollout::TaskTrajectory;
+use minigrid::IMAGE_LEN;
 use tch::{Device, Kind, Tensor};
 
 /// A batch of `B` tasks padded to the longest, `T` steps.

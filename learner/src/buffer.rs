@@ -3,8 +3,8 @@
 
 use std::collections::VecDeque;
 
-use common::minigrid::splitmix::SplitMix64;
 use common::rollout::TaskTrajectory;
+use minigrid::splitmix::SplitMix64;
 
 /// The task buffer.
 #[derive(Debug)]

@@ -30,9 +30,9 @@ use std::fs::File;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-use common::minigrid::splitmix::SplitMix64;
 use common::rollout::TaskTrajectory;
 use common::wire::{pb, TrajectoryShape};
+use minigrid::splitmix::SplitMix64;
 use prost::Message as _;
 use tch::{nn, Tensor};
 

@@ -273,7 +273,7 @@ pub enum TrainConfigError {
     },
     /// The env id is unknown.
     #[error(transparent)]
-    Env(#[from] common::minigrid::UnknownEnv),
+    Env(#[from] minigrid::UnknownEnv),
     /// The model preset is bad.
     #[error(transparent)]
     Model(#[from] common::model::ConfigError),
@@ -333,7 +333,7 @@ impl TrainConfig {
 
     /// The model config this run trains.
     pub fn model_config(&self) -> Result<ModelConfig, TrainConfigError> {
-        let spec = common::minigrid::lookup(&self.run.env_id)?;
+        let spec = minigrid::lookup(&self.run.env_id)?;
         Ok(ModelConfig::preset(
             &self.run.variant,
             i64::from(spec.max_steps),
@@ -349,7 +349,7 @@ impl TrainConfig {
                 why,
             }
         }
-        common::minigrid::lookup(&self.run.env_id)?;
+        minigrid::lookup(&self.run.env_id)?;
         self.model_config()?;
         if self.run.episodes_per_task == 0 {
             return Err(bad("run.episodes_per_task", 0, "must be at least 1"));
@@ -407,7 +407,7 @@ impl TrainConfig {
 
     /// Task horizon H+ of this run.
     pub fn horizon(&self) -> usize {
-        let spec = common::minigrid::lookup(&self.run.env_id).expect("validated env id");
+        let spec = minigrid::lookup(&self.run.env_id).expect("validated env id");
         self.run.episodes_per_task * spec.max_steps as usize
     }
 

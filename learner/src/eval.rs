@@ -2,9 +2,9 @@
 //! per-episode extrinsic return, success rate and length for episodes 1..N,
 //! with greedy and with sampled actions. Episode N (4) is the headline number.
 
-use common::minigrid::EnvSpec;
 use common::model::Model;
 use common::sampler::{SampleError, Sampler, SeedStream, TaskSummary};
+use minigrid::EnvSpec;
 use tch::Device;
 
 /// Per-episode means over the evaluated tasks.

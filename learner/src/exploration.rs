@@ -8,8 +8,8 @@
 
 use std::collections::HashSet;
 
-use common::minigrid::IMAGE_LEN;
 use common::rollout::TaskTrajectory;
+use minigrid::IMAGE_LEN;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 

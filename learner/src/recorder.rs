@@ -11,7 +11,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use common::minigrid::{lookup, EnvSpec};
+use minigrid::{lookup, EnvSpec};
 use tch::Device;
 
 use crate::checkpoint;

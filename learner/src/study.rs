@@ -131,7 +131,7 @@ impl StudySpec {
                 bail!("group[{g}].frames = 0: a positive frame budget is needed");
             }
             for (i, task) in group.tasks.iter().enumerate() {
-                common::minigrid::lookup(task)
+                minigrid::lookup(task)
                     .map_err(|e| anyhow::anyhow!("group[{g}].tasks[{i}]: {e}"))?;
             }
             for (i, variant) in group.variants.iter().enumerate() {

@@ -10,9 +10,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use common::minigrid::lookup;
 use common::rollout::TaskTrajectory;
 use common::sampler::{Sampler, SeedStream, TaskSummary};
+use minigrid::lookup;
 use tch::Device;
 
 use crate::checkpoint;

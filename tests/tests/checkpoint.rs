@@ -5,11 +5,11 @@
 
 use std::collections::BTreeMap;
 
-use common::minigrid::lookup;
 use common::sampler::{Sampler, SeedStream};
 use learner::checkpoint::{checkpoint_dir, latest, list, load, save};
 use learner::config::TrainConfig;
 use learner::update::Learner;
+use minigrid::lookup;
 use tch::{nn, Device, Tensor};
 
 fn config(variant: &str) -> TrainConfig {

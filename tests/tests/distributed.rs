@@ -17,11 +17,11 @@ use std::sync::{mpsc, Arc, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 use actor::client::{LearnerClient, OutcomeKind};
-use common::minigrid::lookup;
 use common::model::{Agent, ModelConfig};
 use common::rollout::TaskTrajectory;
 use common::sampler::{Sampler, SeedStream};
 use common::wire::pb;
+use minigrid::lookup;
 
 const ENV: &str = "MiniGrid-Empty-5x5-v0";
 const TOKEN: &str = "it-secret";

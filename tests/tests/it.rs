@@ -74,7 +74,7 @@ mod tidy {
             .parent()
             .expect("workspace root");
         let mut files = Vec::new();
-        for krate in ["common", "actor", "learner", "tests"] {
+        for krate in ["minigrid", "common", "actor", "learner", "tests"] {
             rust_files(&root.join(krate), &mut files);
         }
         assert!(files.len() > 20, "found only {} files", files.len());
@@ -93,14 +93,20 @@ mod tidy {
         );
     }
 
-    /// The engine stays free of tch, tonic and IO (ARCHITECTURE.md).
+    /// The engine library stays free of tch, tonic and IO (ARCHITECTURE.md).
+    /// Cargo already refuses tch and tonic there (the crate does not depend
+    /// on them; scripts/test.sh checks `cargo tree`); IO is what this catches.
+    /// The `minigrid` CLI under `src/bin` reads and writes files by design.
     #[test]
     fn minigrid_engine_imports_no_tch_or_tonic() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"))
             .parent()
             .expect("workspace root");
         let mut files = Vec::new();
-        rust_files(&root.join("common/src/minigrid"), &mut files);
+        rust_files(&root.join("minigrid/src"), &mut files);
+        let cli = root.join("minigrid/src/bin");
+        files.retain(|f| !f.starts_with(&cli));
+        assert!(files.len() > 10, "found only {} engine files", files.len());
         for f in files {
             let text = std::fs::read_to_string(&f).expect("utf-8 source");
             for banned in ["tch::", "tonic::", "std::fs", "std::net"] {

@@ -9,7 +9,6 @@ use std::time::Duration;
 use actor::client::{
     run_with_reconnect, Backoff, ClientError, LearnerClient, OutcomeKind, SessionConfig,
 };
-use common::minigrid::IMAGE_LEN;
 use common::model::ModelConfig;
 use common::rollout::TaskTrajectory;
 use common::wire;
@@ -18,6 +17,7 @@ use learner::service::{
     serve, Channels, PolicySnapshot, ServeError, ServiceConfig, Submitted, TlsIdentity,
     DEFAULT_INITIAL_CREDITS,
 };
+use minigrid::IMAGE_LEN;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 

@@ -224,7 +224,7 @@ impl TryFrom<pb::HandshakeReply> for RunInfo {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::minigrid::IMAGE_LEN;
+    use minigrid::IMAGE_LEN;
 
     /// A well-formed task of `len` steps and `episodes` episodes, latent 8.
     pub(crate) fn sample(len: usize, episodes: u32) -> TaskTrajectory {

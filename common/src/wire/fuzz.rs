@@ -16,9 +16,9 @@ use prost::Message as _;
 
 use super::convert::TrajectoryShape;
 use super::pb;
-use crate::minigrid::splitmix::SplitMix64;
-use crate::minigrid::IMAGE_LEN;
 use crate::rollout::TaskTrajectory;
+use minigrid::splitmix::SplitMix64;
+use minigrid::IMAGE_LEN;
 
 /// The shape the fuzzed messages are judged against.
 pub const SHAPE: TrajectoryShape = TrajectoryShape {

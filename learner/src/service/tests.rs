@@ -3,7 +3,7 @@
 //! integration binary). Every wait is bounded by a timeout.
 
 use super::*;
-use common::minigrid::IMAGE_LEN;
+use minigrid::IMAGE_LEN;
 use pb::actor_learner_client::ActorLearnerClient;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::task::JoinHandle;

@@ -3,8 +3,8 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use common::minigrid::render::{render_side_by_side, RgbImage};
-use common::minigrid::{Action, EnvSpec, MiniGridEnv};
+use minigrid::render::{render_side_by_side, RgbImage};
+use minigrid::{Action, EnvSpec, MiniGridEnv};
 
 /// Resets `spec` on `seed`, plays `actions` and writes the picture to `out`.
 pub fn render(spec: EnvSpec, seed: u64, actions: &[Action], out: &Path) -> Result<()> {

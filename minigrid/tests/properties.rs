@@ -2,7 +2,7 @@
 //! invariants, and the same seed with the same actions gives the same
 //! trajectory.
 
-use common::minigrid::{Action, MiniGridEnv, ObjectKind, REGISTRY};
+use minigrid::{Action, MiniGridEnv, ObjectKind, REGISTRY};
 use proptest::prelude::*;
 
 /// (boxes, keys + balls including those hidden in boxes). Opening a box

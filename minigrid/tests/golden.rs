@@ -11,11 +11,11 @@
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 
-use common::minigrid::rng::{NpRandom, Pcg64};
-use common::minigrid::{
+use flate2::read::GzDecoder;
+use minigrid::rng::{NpRandom, Pcg64};
+use minigrid::{
     lookup, Action, Color, Grid, InjectedState, MiniGridEnv, Mission, ObjectKind, WorldObj,
 };
-use flate2::read::GzDecoder;
 use serde_json::Value;
 
 fn fixtures() -> PathBuf {

@@ -2,8 +2,8 @@
 //! the middle column, a ball behind a locked door on the right, its key in a
 //! room on the left, and random doors until every room is reachable.
 
-use crate::minigrid::env::{MiniGridEnv, Mission};
-use crate::minigrid::grid::{Color, DoorState, ObjectKind, WorldObj};
+use crate::env::{MiniGridEnv, Mission};
+use crate::grid::{Color, DoorState, ObjectKind, WorldObj};
 
 const NUM_COLS: usize = 3;
 

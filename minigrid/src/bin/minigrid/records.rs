@@ -5,8 +5,8 @@
 use std::io::Write;
 
 use anyhow::Result;
-use common::minigrid::splitmix::{SplitMix64, ACTION_TABLE};
-use common::minigrid::{Action, EnvSpec, MiniGridEnv, ObjectKind};
+use minigrid::splitmix::{SplitMix64, ACTION_TABLE};
+use minigrid::{Action, EnvSpec, MiniGridEnv, ObjectKind};
 use serde::Serialize;
 
 type Triple = [u8; 3];
@@ -145,7 +145,7 @@ pub fn replay(
         height: spec.height,
         max_steps: spec.max_steps,
         see_through_walls: spec.see_through_walls,
-        agent_view_size: common::minigrid::VIEW_SIZE,
+        agent_view_size: minigrid::VIEW_SIZE,
         seeds,
         steps: n_steps,
         minigrid: "3.3.0",

@@ -6,8 +6,8 @@
 //! rejects), the overlap test skips the previous room, and `place_room`
 //! returns true even when none of its children could be placed.
 
-use crate::minigrid::env::{MiniGridEnv, Mission};
-use crate::minigrid::grid::{Color, DoorState, WorldObj};
+use crate::env::{MiniGridEnv, Mission};
+use crate::grid::{Color, DoorState, WorldObj};
 
 const MIN_ROOM_SIZE: i64 = 4;
 

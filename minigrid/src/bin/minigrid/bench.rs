@@ -4,8 +4,8 @@
 
 use std::time::Instant;
 
-use common::minigrid::splitmix::SplitMix64;
-use common::minigrid::{Action, EnvSpec, MiniGridEnv};
+use minigrid::splitmix::SplitMix64;
+use minigrid::{Action, EnvSpec, MiniGridEnv};
 
 /// Steps per second over about `seconds` of stepping.
 pub fn steps_per_second(spec: EnvSpec, seconds: f64) -> f64 {

@@ -5,8 +5,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Result;
-use common::minigrid::splitmix::SplitMix64;
-use common::minigrid::{Action, EnvSpec, MetaTask};
+use minigrid::splitmix::SplitMix64;
+use minigrid::{Action, EnvSpec, MetaTask};
 
 /// Plays `n_tasks` tasks of `episodes` episodes each and prints a report.
 pub fn run(spec: EnvSpec, n_tasks: u64, episodes: usize, render: Option<&Path>) -> Result<()> {

@@ -10,7 +10,7 @@ mod render_png;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use common::minigrid::{self, Action};
+use minigrid::Action;
 
 #[derive(Parser, Debug)]
 #[command(

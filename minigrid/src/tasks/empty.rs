@@ -1,8 +1,8 @@
 //! `EmptyEnv`: border walls, goal in the bottom-right corner, agent at (1, 1)
 //! facing east. No RNG draws at all.
 
-use crate::minigrid::env::{MiniGridEnv, Mission};
-use crate::minigrid::grid::WorldObj;
+use crate::env::{MiniGridEnv, Mission};
+use crate::grid::WorldObj;
 
 /// Builds the layout.
 pub fn generate(env: &mut MiniGridEnv) {

@@ -151,7 +151,7 @@ impl MetaTask {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::minigrid::registry::lookup;
+    use crate::registry::lookup;
 
     #[test]
     fn four_episodes_share_the_layout_and_pose() {

@@ -1,9 +1,9 @@
 //! Criterion bench of one engine step (random action, full observation,
 //! resets included) for each of the paper's envs.
 
-use common::minigrid::splitmix::SplitMix64;
-use common::minigrid::{make, Action, PAPER_ENVS};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use minigrid::splitmix::SplitMix64;
+use minigrid::{make, Action, PAPER_ENVS};
 
 fn bench_steps(c: &mut Criterion) {
     let mut group = c.benchmark_group("minigrid_step");

@@ -2,8 +2,8 @@
 //! kind, so the dynamics are covered without relying on a generator. The only
 //! draw is the agent's start.
 
-use crate::minigrid::env::{MiniGridEnv, Mission};
-use crate::minigrid::grid::{Color, DoorState, WorldObj};
+use crate::env::{MiniGridEnv, Mission};
+use crate::grid::{Color, DoorState, WorldObj};
 
 /// Builds the layout.
 pub fn generate(env: &mut MiniGridEnv) {

@@ -1,8 +1,8 @@
 //! `DoorKeyEnv`: a vertical wall splits the room; the agent and a yellow key
 //! start on the left, a locked yellow door leads to the goal on the right.
 
-use crate::minigrid::env::{MiniGridEnv, Mission};
-use crate::minigrid::grid::{Color, DoorState, WorldObj};
+use crate::env::{MiniGridEnv, Mission};
+use crate::grid::{Color, DoorState, WorldObj};
 
 /// Builds the layout.
 pub fn generate(env: &mut MiniGridEnv) {
