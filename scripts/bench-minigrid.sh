@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Side-by-side MiniGrid speed: the Python reference (bench() of
-# minigrid_speed.py, gym.make'd env, random actions, resets in the loop) and
-# `minigrid bench` (one core, same protocol), in one run, with the ratio.
+# tools/minigrid_speed.py, gym.make'd env, random actions, resets in the loop)
+# and `minigrid bench` (one core, same protocol), in one run, with the ratio.
 # Usage: scripts/bench-minigrid.sh [SECONDS] [TRIALS] [ENV_ID ...]
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
@@ -12,8 +12,6 @@ shift $(( $# > 2 ? 2 : $# ))
 envs=("$@")
 [[ ${#envs[@]} -gt 0 ]] || envs=(MiniGrid-MultiRoom-N4-S5-v1 MiniGrid-MultiRoom-N6-v0
     MiniGrid-KeyCorridorS3R1-v0 MiniGrid-KeyCorridorS3R2-v0 MiniGrid-Empty-5x5-v0 MiniGrid-DoorKey-5x5-v0)
-tools=${BIMRL_REF_TOOLS:-$BIMRL_ROOT/../shared/tools}
-[[ -f $tools/minigrid_speed.py ]] || { echo "no minigrid_speed.py under $tools (set BIMRL_REF_TOOLS)" >&2; exit 1; }
 bash scripts/setup.sh >/dev/null
 # The venvs may be new: recompute the paths that env.sh derives from them.
 source scripts/env.sh
@@ -21,10 +19,10 @@ cargo build --release --quiet -p minigrid --bin minigrid
 bin=$CARGO_TARGET_DIR/release/minigrid
 printf '%-30s %14s %14s %9s\n' env "python steps/s" "rust steps/s" ratio
 for id in "${envs[@]}"; do
-    py=$(PYTHONPATH=$tools "$BIMRL_REF_VENV/bin/python" -W ignore -c "
+    py=$(PYTHONPATH=$BIMRL_ROOT/tools "$BIMRL_REF_VENV/bin/python" -W ignore -c "
 import sys, gymnasium as gym, minigrid, minigrid_speed
 env = gym.make(sys.argv[1])
-print(round(max(minigrid_speed.bench(env, float(sys.argv[2]))[0] for _ in range(int(sys.argv[3])))))
+print(round(max(minigrid_speed.bench(env, float(sys.argv[2])) for _ in range(int(sys.argv[3])))))
 " "$id" "$secs" "$trials")
     rs=0
     for _ in $(seq "$trials"); do

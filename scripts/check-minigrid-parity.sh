@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Runs the Python reference dump and `minigrid replay` on the same env, seeds
+# Runs the project's reference dump (tools/minigrid_dump.py, on the real Farama
+# package in the reference venv) and `minigrid replay` on the same env, seeds
 # and steps and diffs them record for record, for every registered env (both
 # random play and the scripted planner's successful episodes).
 # Usage: scripts/check-minigrid-parity.sh [--seeds A-B] [--steps N] [--envs ID,ID]
-# Skips (exit 0, with a message) when the reference dump tools are absent.
+# It never skips: a missing reference venv is installed by scripts/setup.sh, and
+# anything that keeps the comparison from running is an error (exit 1).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
@@ -19,11 +21,7 @@ while [[ $# -gt 0 ]]; do
         *) echo "unknown argument $1" >&2; exit 2 ;;
     esac
 done
-tools=${BIMRL_REF_TOOLS:-$BIMRL_ROOT/../shared/tools}
-if [[ ! -f $tools/minigrid_ref_dump.py ]]; then
-    echo "[parity] skipped: no reference dump tool at $tools (set BIMRL_REF_TOOLS)"
-    exit 0
-fi
+dump=$BIMRL_ROOT/tools/minigrid_dump.py
 bash scripts/setup.sh >/dev/null
 # The venvs may be new: recompute the paths that env.sh derives from them.
 source scripts/env.sh
@@ -32,9 +30,9 @@ bin=$CARGO_TARGET_DIR/debug/minigrid
 [[ -n $envs ]] || envs=$("$bin" list | awk '{print $1}' | paste -sd,)
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
-"$BIMRL_REF_VENV/bin/python" "$tools/minigrid_ref_dump.py" --out "$work/random" \
-    --seeds "$seeds" --steps "$steps" --envs "$envs" --zoo-seeds "$seeds" >/dev/null
-"$BIMRL_REF_VENV/bin/python" "$tools/minigrid_ref_dump.py" --policy planner --out "$work/planner" \
+"$BIMRL_REF_VENV/bin/python" "$dump" --out "$work/random" \
+    --seeds "$seeds" --steps "$steps" --envs "$envs" >/dev/null
+"$BIMRL_REF_VENV/bin/python" "$dump" --policy planner --out "$work/planner" \
     --seeds "$seeds" --steps "$steps" --envs "${envs//,SpecZoo-9x9/}" >/dev/null
 fail=0
 records=0
@@ -79,4 +77,12 @@ if [[ $fail -ne 0 ]]; then
     echo "[parity] FAILED"
     exit 1
 fi
-echo "[parity] ${#ids[@]} envs, seeds $seeds, $records records identical to the Python reference"
+if [[ $records -eq 0 ]]; then
+    echo "[parity] FAILED: no records were compared"
+    exit 1
+fi
+successes=$("$BIMRL_REF_VENV/bin/python" -c '
+import json, sys
+print(sum(e["success"] for e in json.load(open(sys.argv[1]))["envs"].values()))' "$work/planner/index.json")
+echo "[parity] ${#ids[@]} envs, seeds $seeds, $records records identical to the Python reference" \
+    "($successes planner successes among them)"

@@ -2,9 +2,10 @@
 # The project's test command: sets up what is missing (idempotent), then runs
 # formatting and lint checks, every Rust test of the workspace, the engine
 # crate's dependency boundary, a parity check of the MiniGrid engine against
-# the Python reference on seeds that the committed fixtures never used, the
-# offline Kubernetes manifest validation, and the docker-compose cluster test
-# when a Docker engine is available.
+# the Python reference on seeds that the committed fixtures never used (it
+# never skips: if it cannot run, this command fails), the offline Kubernetes
+# manifest validation, and the docker-compose cluster test when a Docker
+# engine is available.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"

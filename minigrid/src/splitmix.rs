@@ -1,5 +1,5 @@
 //! SplitMix64 and the weighted action table of the reference dump script
-//! (`minigrid_ref_dump.py`), so fixed pseudo-random action streams can be
+//! (`tools/minigrid_dump.py`), so fixed pseudo-random action streams can be
 //! replayed without Python.
 
 use super::action::Action;

@@ -1,4 +1,4 @@
-//! `SpecZoo-9x9`: the test room of `minigrid_ref_dump.py` holding every object
+//! `SpecZoo-9x9`: the test room of `tools/minigrid_dump.py` holding every object
 //! kind, so the dynamics are covered without relying on a generator. The only
 //! draw is the agent's start.
 

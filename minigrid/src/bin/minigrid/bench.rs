@@ -1,6 +1,6 @@
 //! `minigrid bench`: single-core steps/second with random actions, a full
 //! observation every step and resets inside the timed loop (the protocol of
-//! `minigrid_speed.py`).
+//! `tools/minigrid_speed.py`).
 
 use std::time::Instant;
 

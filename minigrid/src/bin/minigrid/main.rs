@@ -1,6 +1,6 @@
 //! `minigrid`: replay, render, benchmark and demo the native MiniGrid engine.
 //!
-//! `replay` prints the record format of `minigrid_ref_dump.py` line for line,
+//! `replay` prints the record format of `tools/minigrid_dump.py` line for line,
 //! so its output can be diffed against the Python reference directly.
 
 mod bench;
@@ -26,7 +26,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Print reset/step records as JSON lines, in the exact format of the
-    /// Python reference dump (`minigrid_ref_dump.py`).
+    /// Python reference dump (`tools/minigrid_dump.py`).
     Replay {
         /// Registered env id, e.g. MiniGrid-MultiRoom-N4-S5-v1.
         #[arg(long)]

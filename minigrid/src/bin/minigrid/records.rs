@@ -1,4 +1,4 @@
-//! The JSON-lines record format of `minigrid_ref_dump.py` (meta, reset and
+//! The JSON-lines record format of `tools/minigrid_dump.py` (meta, reset and
 //! step records, field for field and in the same key order), so `replay`
 //! output diffs cleanly against the Python dump.
 
