@@ -5,6 +5,8 @@ export BIMRL_ROOT
 export BIMRL_TORCH_VERSION=2.15.0
 export BIMRL_TORCH_VENV=${BIMRL_TORCH_VENV:-$BIMRL_ROOT/.venv-torch}
 export BIMRL_REF_VENV=${BIMRL_REF_VENV:-$BIMRL_ROOT/.venv-minigrid}
+# The engine's Python package (bimrl_minigrid) is installed and tested here.
+export BIMRL_PY_VENV=${BIMRL_PY_VENV:-$BIMRL_ROOT/.venv-python}
 # tch links the libtorch inside the pip wheel (LIBTORCH); the binaries get an
 # rpath to it from the build scripts, so nobody needs LD_LIBRARY_PATH.
 # (A glob that matches nothing yet stays literal; scripts source this file again

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Installs everything the build and the tests need, idempotently (a second
 # run only checks): PyTorch 2.15.0 from PyPI into a project-local venv (its
-# libtorch is what tch links), and the pinned reference MiniGrid venv used to
-# generate and cross-check golden fixtures. protoc, when needed, comes from a
+# libtorch is what tch links), the pinned reference MiniGrid venv used to
+# generate and cross-check golden fixtures, and the Python venv where the
+# engine's package bimrl_minigrid is built (maturin), installed and tested
+# against the same pinned minigrid (scripts/build-python.sh). protoc, when needed, comes from a
 # crate that vendors it, so there is nothing to install for it here.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
@@ -44,3 +46,20 @@ else
     ref_ok || { echo "[setup] reference venv is incomplete" >&2; exit 1; }
     say "reference MiniGrid venv installed"
 fi
+
+py_pins=(maturin==1.16.0 pytest==9.2.0 minigrid==3.3.0 gymnasium==1.4.0 numpy==2.4.6)
+py_ok() {
+    [[ -x $BIMRL_PY_VENV/bin/maturin ]] && "$BIMRL_PY_VENV/bin/python" -c 'import minigrid, gymnasium, numpy, pytest
+assert (minigrid.__version__, gymnasium.__version__, numpy.__version__, pytest.__version__) == ("3.3.0", "1.4.0", "2.4.6", "9.2.0")' 2>/dev/null
+}
+
+if py_ok; then
+    say "Python package venv ready in $BIMRL_PY_VENV"
+else
+    say "installing ${py_pins[*]} into $BIMRL_PY_VENV"
+    python3 -m venv "$BIMRL_PY_VENV"
+    "$BIMRL_PY_VENV/bin/pip" install --quiet --disable-pip-version-check "${py_pins[@]}"
+    py_ok || { echo "[setup] Python package venv is incomplete" >&2; exit 1; }
+    say "Python package venv installed"
+fi
+bash "$BIMRL_ROOT/scripts/build-python.sh"

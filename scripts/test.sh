@@ -3,9 +3,10 @@
 # formatting and lint checks, every Rust test of the workspace, the engine
 # crate's dependency boundary, a parity check of the MiniGrid engine against
 # the Python reference on seeds that the committed fixtures never used (it
-# never skips: if it cannot run, this command fails), the offline Kubernetes
-# manifest validation, and the docker-compose cluster test when a Docker
-# engine is available.
+# never skips: if it cannot run, this command fails), the pytest suite of the
+# engine's Python package (built and installed by setup.sh), the offline
+# Kubernetes manifest validation, and the docker-compose cluster test when a
+# Docker engine is available.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
@@ -34,6 +35,13 @@ if ldd "$CARGO_TARGET_DIR/debug/minigrid" | grep -E 'libtorch|libc10|libssl|libc
 fi
 echo "[test] MiniGrid parity on unseen seeds against the Python reference"
 bash scripts/check-minigrid-parity.sh --seeds 1000-1005 --steps 120
+echo "[test] the Python package bimrl_minigrid: links no libtorch; pytest (parity with minigrid, Gymnasium checker, errors)"
+native=$("$BIMRL_PY_VENV/bin/python" -c 'import bimrl_minigrid._native as m; print(m.__file__)')
+if ldd "$native" | grep -E 'libtorch|libc10'; then
+    echo "[test] $native links the libraries above" >&2
+    exit 1
+fi
+"$BIMRL_PY_VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
 echo "[test] Kubernetes manifests: render both overlays and validate against the API schemas"
 bash deploy/k8s/validate.sh
 echo "[test] docker-compose cluster (skipped without a Docker engine)"

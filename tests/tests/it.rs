@@ -74,7 +74,7 @@ mod tidy {
             .parent()
             .expect("workspace root");
         let mut files = Vec::new();
-        for krate in ["minigrid", "common", "actor", "learner", "tests"] {
+        for krate in ["minigrid", "common", "actor", "learner", "tests", "python"] {
             rust_files(&root.join(krate), &mut files);
         }
         assert!(files.len() > 20, "found only {} files", files.len());
@@ -91,6 +91,26 @@ mod tidy {
             missing.is_empty(),
             "files without a //! module doc: {missing:?}"
         );
+    }
+
+    /// The Python bindings allow `unsafe_code` only for what pyo3's macros
+    /// expand to (python/Cargo.toml); their own source writes none.
+    #[test]
+    fn python_bindings_write_no_unsafe_code() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .parent()
+            .expect("workspace root");
+        let mut files = Vec::new();
+        rust_files(&root.join("python/src"), &mut files);
+        assert!(!files.is_empty(), "no sources under python/src");
+        for f in files {
+            let text = std::fs::read_to_string(&f).expect("utf-8 source");
+            assert!(
+                !text.contains("unsafe"),
+                "{} contains `unsafe`",
+                f.display()
+            );
+        }
     }
 
     /// The engine library stays free of tch, tonic and IO (ARCHITECTURE.md).
