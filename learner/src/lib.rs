@@ -30,6 +30,7 @@ pub mod losses;
 pub mod metrics;
 pub mod optim;
 pub mod plot;
+pub mod profile;
 pub mod recorder;
 pub mod report;
 pub mod service;

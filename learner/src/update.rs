@@ -33,6 +33,7 @@ use crate::losses::ppo::{normalize, policy_loss, value_loss};
 use crate::losses::regularizers::{hebbian_l2, retrieval_loss};
 use crate::losses::value_prediction::value_prediction_loss;
 use crate::optim::{linear_anneal, step_lr, Adam};
+use crate::profile::Sections;
 
 /// Losses and diagnostics of one update (means over its minibatches).
 pub type UpdateStats = BTreeMap<&'static str, f64>;
@@ -73,6 +74,9 @@ pub struct Learner {
     /// Running variance of the discounted task return of c_ext·r_ext, for
     /// `reward.normalize_for_policy` (also in `decoders_vs`).
     return_norm: RunningNorm,
+    /// Per-section time and op counts of updates, when profiling (the
+    /// profile bench sets it; `None` costs nothing).
+    pub profile: Option<Sections>,
     device: Device,
 }
 
@@ -116,6 +120,14 @@ pub const CLIPFRAC_BY_LAG: [&str; 5] = [
     "clipfrac_lag/3",
     "clipfrac_lag/4+",
 ];
+/// Profile sections of each epoch's recompute (the last takes later epochs).
+const RECOMPUTE_LAPS: [&str; 4] = [
+    "recompute, epoch 1",
+    "recompute, epoch 2",
+    "recompute, epoch 3",
+    "recompute, epoch 4+",
+];
+
 /// Belief KL to the task's final posterior, by episode (1-based; the last
 /// entry also takes any later episode).
 pub const BELIEF_KL: [&str; 4] = [
@@ -280,10 +292,18 @@ impl Learner {
             skipped_in_row: 0,
             poison_next_grad: false,
             return_norm,
+            profile: None,
             device,
         };
         learner.apply_schedules();
         Ok(learner)
+    }
+
+    /// Charges the time since the previous lap to profile section `name`.
+    fn lap(&mut self, name: &'static str) {
+        if let Some(p) = &mut self.profile {
+            p.lap(name);
+        }
     }
 
     /// The policy version actors should tag data with (= updates done).
@@ -537,10 +557,15 @@ impl Learner {
     pub fn update(&mut self, tasks: &[TaskTrajectory]) -> UpdateStats {
         let latent = self.agent.config().encoder.latent;
         let refs: Vec<&TaskTrajectory> = tasks.iter().collect();
+        if let Some(p) = &mut self.profile {
+            p.restart();
+        }
         let batch = TaskBatch::new(&refs, latent, self.device);
         let mut stats = UpdateStats::new();
+        self.lap("batch");
         // Current-weights pass: critic values, latents for the bonuses.
         let out0 = tch::no_grad(|| self.forward(&batch.inputs, batch.b));
+        self.lap("current-weights pass");
         let values0 = tensor_to_per_task(&out0.values, &batch.lengths);
         let shaped = self.shaped_rewards(&refs, &batch, &out0, &mut stats);
         let (gamma, lambda) = (self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda);
@@ -564,13 +589,15 @@ impl Learner {
         if self.cfg.value_prediction.normalize_targets {
             vp_targets = standardize(vp_targets);
         }
+        self.lap("bonuses, GAE, targets");
         self.diagnostics(tasks, &batch, &out0, &mut stats);
+        self.lap("diagnostics");
 
         let n_tasks = tasks.len();
         let minibatches = self.cfg.ppo.minibatches.min(n_tasks).max(1);
         let mut sums: BTreeMap<&'static str, f64> = BTreeMap::new();
         let mut count = 0.0;
-        for _epoch in 0..self.cfg.ppo.epochs {
+        for epoch in 0..self.cfg.ppo.epochs {
             let mut order: Vec<usize> = (0..n_tasks).collect();
             for i in (1..order.len()).rev() {
                 order.swap(i, (self.rng.next_u64() % (i as u64 + 1)) as usize);
@@ -593,6 +620,7 @@ impl Learner {
                     &returns,
                     &values0,
                     &vp_targets,
+                    epoch,
                 );
                 for (k, v) in mb_stats {
                     *sums.entry(k).or_insert(0.0) += v;
@@ -624,6 +652,7 @@ impl Learner {
         self.updates += 1;
         self.frames += batch.frames() as u64;
         self.apply_schedules();
+        self.lap("normalisers, buffer");
         stats
     }
 
@@ -637,6 +666,7 @@ impl Learner {
         returns: &[Vec<f32>],
         values0: &[Vec<f32>],
         vp_targets: &[Vec<f32>],
+        epoch: usize,
     ) -> BTreeMap<&'static str, f64> {
         let latent = self.agent.config().encoder.latent;
         let mut refs: Vec<&TaskTrajectory> = chosen.iter().map(|&i| &tasks[i]).collect();
@@ -661,8 +691,10 @@ impl Learner {
         let ret = pad(chosen.iter().map(|&i| returns[i].clone()).collect());
         let old_v = pad(chosen.iter().map(|&i| values0[i].clone()).collect());
         let vp_t = pad(chosen.iter().map(|&i| vp_targets[i].clone()).collect());
+        self.lap("minibatch assembly");
 
         let out = self.forward(&batch.inputs, b);
+        self.lap(RECOMPUTE_LAPS[epoch.min(RECOMPUTE_LAPS.len() - 1)]);
         let logp = action_log_probs(&out.logits, &batch.actions);
         let entropy = masked_mean(&policy_entropy(&out.logits), &policy_mask);
         let adv = if self.cfg.ppo.normalize_advantages {
@@ -724,6 +756,7 @@ impl Learner {
         stats.insert("losses/entropy", entropy.double_value(&[]));
         stats.insert("losses/clipfrac", pl.clipfrac);
         stats.insert("losses/approx_kl", pl.approx_kl);
+        self.lap("PPO terms");
 
         let lengths = batch.lengths.clone();
         let all: Vec<usize> = (0..b as usize).collect();
@@ -771,6 +804,7 @@ impl Learner {
                 }
             }
         }
+        self.lap("ELBO terms");
         // Level-2 value prediction on the current tasks.
         if let (Some(dec), Some(o2)) = (&self.decoders, &out.value_predictor_out) {
             let v = &self.cfg.value_prediction;
@@ -818,6 +852,7 @@ impl Learner {
                 }
             }
         }
+        self.lap("value-prediction terms");
         // Memory losses.
         if let Some(mem) = &self.agent.model.memory {
             let ml = &self.cfg.memory_loss;
@@ -854,6 +889,7 @@ impl Learner {
                 loss = loss + l2;
             }
         }
+        self.lap("memory terms");
         // RND predictor (BeBold on observations, HyperX on hyper-states).
         if let Some(rnd) = &self.rnd {
             let valid_rows = batch.valid.reshape([rows]).nonzero().squeeze_dim(1);
@@ -868,6 +904,7 @@ impl Learner {
                 loss = loss + rl;
             }
         }
+        self.lap("RND terms");
         let total = loss.double_value(&[]);
         stats.insert("losses/total", total);
         let values: Vec<(&'static str, f64)> = terms
@@ -882,6 +919,7 @@ impl Learner {
         }
         self.opt.zero_grad();
         self.opt_heads.zero_grad();
+        self.lap("loss read-out, zero_grad");
         if !total.is_finite() {
             let bad: Vec<&str> = values
                 .iter()
@@ -893,6 +931,7 @@ impl Learner {
             return stats;
         }
         loss.backward();
+        self.lap("backward");
         if std::mem::take(&mut self.poison_next_grad) {
             self.opt.poison_first_grad();
         }
@@ -917,6 +956,7 @@ impl Learner {
         self.opt.step();
         self.opt_heads.step();
         self.skipped_in_row = 0;
+        self.lap("clip, optimiser step");
         stats
     }
 

@@ -1,0 +1,225 @@
+//! Where a learner update's time goes, section by section: wall time and
+//! libtorch op count of the current-weights pass, each epoch's recompute,
+//! each loss's terms, backward and the optimiser, plus acting, and the
+//! resulting frames/s (in-process, one thread). Prints a table; see
+//! docs/performance.md for what the figures mean and how they changed.
+//!
+//!     cargo bench -p learner --bench update_profile -- [--variant bimrl]
+//!         [--env MiniGrid-MultiRoom-N4-S5-v1] [--updates 4] [--warmup 1]
+//!         [--tasks-per-update N] [--minibatches N] [--config FILE]
+//!
+//! Times come from updates run with the op counter off; op counts from one
+//! more update with it on (observing every op slows it; the last line says
+//! by how much). Defaults: the checked-in config of the variant.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use common::minigrid::lookup;
+use common::rollout::TaskTrajectory;
+use common::sampler::{Sampler, SeedStream};
+use learner::config::TrainConfig;
+use learner::profile::Sections;
+use learner::update::Learner;
+use tch::Device;
+
+struct Args {
+    variant: String,
+    env: String,
+    updates: usize,
+    warmup: usize,
+    overrides: String,
+}
+
+fn parse_args() -> Result<Args> {
+    let mut args = Args {
+        variant: "bimrl".into(),
+        env: "MiniGrid-MultiRoom-N4-S5-v1".into(),
+        updates: 4,
+        warmup: 1,
+        overrides: String::new(),
+    };
+    let mut sampler = String::new();
+    let mut ppo = String::new();
+    let mut it = std::env::args().skip(1);
+    while let Some(a) = it.next() {
+        let mut value = |name: &str| it.next().with_context(|| format!("{name} needs a value"));
+        match a.as_str() {
+            "--bench" => {}
+            "--variant" => args.variant = value("--variant")?,
+            "--env" => args.env = value("--env")?,
+            "--updates" => args.updates = value("--updates")?.parse().context("--updates")?,
+            "--warmup" => args.warmup = value("--warmup")?.parse().context("--warmup")?,
+            "--tasks-per-update" => {
+                let n: usize = value("--tasks-per-update")?
+                    .parse()
+                    .context("--tasks-per-update")?;
+                sampler += &format!("tasks_per_update = {n}\nnum_envs = {n}\n");
+            }
+            "--minibatches" => {
+                let n: usize = value("--minibatches")?.parse().context("--minibatches")?;
+                ppo += &format!("minibatches = {n}\n");
+            }
+            "--config" => {
+                let path = value("--config")?;
+                args.overrides +=
+                    &std::fs::read_to_string(&path).with_context(|| format!("reading {path}"))?;
+                args.overrides.push('\n');
+            }
+            other => bail!(
+                "unknown argument {other:?} (see the doc comment of benches/update_profile.rs)"
+            ),
+        }
+    }
+    if !sampler.is_empty() {
+        args.overrides += &format!("[sampler]\n{sampler}");
+    }
+    if !ppo.is_empty() {
+        args.overrides += &format!("[ppo]\n{ppo}");
+    }
+    if args.updates == 0 {
+        bail!("--updates must be at least 1");
+    }
+    Ok(args)
+}
+
+/// One round of `tasks_per_update` tasks, and how long acting took.
+fn collect(learner: &Learner, sampler: &mut Sampler) -> Result<(Vec<TaskTrajectory>, Duration)> {
+    let n = learner.cfg.sampler.tasks_per_update;
+    let mut tasks = Vec::with_capacity(n);
+    let t0 = Instant::now();
+    sampler
+        .run_round(&learner.agent.model, learner.version(), n, |t| {
+            tasks.push(t)
+        })
+        .context("acting")?;
+    Ok((tasks, t0.elapsed()))
+}
+
+fn frames_of(tasks: &[TaskTrajectory]) -> usize {
+    tasks.iter().map(|t| t.len()).sum()
+}
+
+fn main() -> Result<()> {
+    let args = parse_args()?;
+    tch::set_num_threads(1);
+    let user = format!("[run]\nenv_id = {:?}\n{}", args.env, args.overrides);
+    let cfg = TrainConfig::resolve(&args.variant, Some(&user)).context("config")?;
+    let spec = lookup(&cfg.run.env_id)?;
+    let mut learner = Learner::new(cfg.clone(), Device::Cpu)?;
+    let mut sampler = Sampler::new(
+        &learner.agent.model,
+        spec,
+        cfg.run.episodes_per_task,
+        cfg.sampler.num_envs,
+        SeedStream::training(0, 1),
+        Device::Cpu,
+    );
+    sampler.newness_k = cfg.sampler.newness_k;
+    println!(
+        "update profile: {} on {}, {} tasks/update, {} epochs x {} minibatches, 1 thread, {} timed updates",
+        args.variant,
+        args.env,
+        cfg.sampler.tasks_per_update,
+        cfg.ppo.epochs,
+        cfg.ppo.minibatches,
+        args.updates
+    );
+    learner.profile = Some(Sections::new(None));
+    for _ in 0..args.warmup {
+        let (tasks, _) = collect(&learner, &mut sampler)?;
+        learner.update(&tasks);
+    }
+    if let Some(p) = &mut learner.profile {
+        p.clear();
+    }
+    let (mut act, mut upd) = (Duration::ZERO, Duration::ZERO);
+    let (mut frames, mut padded) = (0usize, 0usize);
+    for _ in 0..args.updates {
+        let (tasks, dt) = collect(&learner, &mut sampler)?;
+        act += dt;
+        let t_max = tasks.iter().map(|t| t.len()).max().unwrap_or(0);
+        frames += frames_of(&tasks);
+        padded += t_max * tasks.len();
+        let t0 = Instant::now();
+        learner.update(&tasks);
+        upd += t0.elapsed();
+    }
+    let timed = learner.profile.take().expect("profile set");
+
+    // One more round and update with the op counter on.
+    torch_opcount::enable();
+    let before = torch_opcount::count();
+    let (tasks, _) = collect(&learner, &mut sampler)?;
+    let act_ops = torch_opcount::count() - before;
+    let counted_frames = frames_of(&tasks);
+    learner.profile = Some(Sections::new(Some(torch_opcount::count)));
+    let t0 = Instant::now();
+    learner.update(&tasks);
+    let counted_time = t0.elapsed();
+    torch_opcount::disable();
+    let counted = learner.profile.take().expect("profile set");
+
+    let n = args.updates as f64;
+    let upd_ms = upd.as_secs_f64() * 1e3 / n;
+    println!(
+        "\n{:<30} {:>9} {:>7} {:>10} {:>7}",
+        "section (mean per update)", "ms", "share", "ops", "µs/op"
+    );
+    let total_ops: u64 = counted.totals().iter().map(|(_, t)| t.ops).sum();
+    for (name, t) in timed.totals() {
+        let ms = t.time.as_secs_f64() * 1e3 / n;
+        let ops = counted
+            .totals()
+            .iter()
+            .find(|(c, _)| c == name)
+            .map_or(0, |(_, c)| c.ops);
+        println!(
+            "{:<30} {:>9.1} {:>6.1}% {:>10} {:>7.2}",
+            name,
+            ms,
+            100.0 * ms / upd_ms,
+            ops,
+            if ops > 0 {
+                ms * 1e3 / ops as f64
+            } else {
+                f64::NAN
+            }
+        );
+    }
+    println!(
+        "{:<30} {:>9.1} {:>6.1}% {:>10} {:>7.2}",
+        "update",
+        upd_ms,
+        100.0,
+        total_ops,
+        upd_ms * 1e3 / total_ops.max(1) as f64
+    );
+    let act_ms = act.as_secs_f64() * 1e3 / n;
+    println!(
+        "{:<30} {:>9.1} {:>7} {:>10} {:>7.2}",
+        "acting (same tasks)",
+        act_ms,
+        "",
+        act_ops,
+        act_ms * 1e3 / act_ops.max(1) as f64
+    );
+    println!(
+        "\nframes/update {:.0}; real frames fill {:.0}% of the padded [T, B] batch",
+        frames as f64 / n,
+        100.0 * frames as f64 / padded.max(1) as f64
+    );
+    println!(
+        "frames/s: in-process {:.0} (update alone {:.0}, acting alone {:.0}); ops/frame: update {:.1}, acting {:.1}",
+        frames as f64 / (act + upd).as_secs_f64(),
+        frames as f64 / upd.as_secs_f64(),
+        frames as f64 / act.as_secs_f64(),
+        total_ops as f64 / counted_frames.max(1) as f64,
+        act_ops as f64 / counted_frames.max(1) as f64,
+    );
+    println!(
+        "(op counter on: that update ran at {:.0} frames/s)",
+        counted_frames as f64 / counted_time.as_secs_f64()
+    );
+    Ok(())
+}
