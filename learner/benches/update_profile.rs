@@ -1,16 +1,18 @@
 //! Where a learner update's time goes, section by section: wall time and
 //! libtorch op count of the current-weights pass, each epoch's recompute,
 //! each loss's terms, backward and the optimiser, plus acting, and the
-//! resulting frames/s (in-process, one thread). Prints a table; see
+//! resulting frames/s (in-process, one thread) and the peak RSS. Prints a table; see
 //! docs/performance.md for what the figures mean and how they changed.
 //!
 //!     cargo bench -p learner --bench update_profile -- [--variant bimrl]
 //!         [--env MiniGrid-MultiRoom-N4-S5-v1] [--updates 4] [--warmup 1]
-//!         [--tasks-per-update N] [--minibatches N] [--config FILE]
+//!         [--tasks-per-update N] [--minibatches N] [--config FILE] [--top-ops 25]
 //!
 //! Times come from updates run with the op counter off; op counts from one
 //! more update with it on (observing every op slows it; the last line says
-//! by how much). Defaults: the checked-in config of the variant.
+//! by how much), which also times each operator and autograd node by name
+//! and prints the `--top-ops` that took most. Defaults: the checked-in config
+//! of the variant.
 
 use std::time::{Duration, Instant};
 
@@ -29,6 +31,7 @@ struct Args {
     updates: usize,
     warmup: usize,
     overrides: String,
+    top_ops: usize,
 }
 
 fn parse_args() -> Result<Args> {
@@ -38,6 +41,7 @@ fn parse_args() -> Result<Args> {
         updates: 4,
         warmup: 1,
         overrides: String::new(),
+        top_ops: 25,
     };
     let mut sampler = String::new();
     let mut ppo = String::new();
@@ -50,6 +54,7 @@ fn parse_args() -> Result<Args> {
             "--env" => args.env = value("--env")?,
             "--updates" => args.updates = value("--updates")?.parse().context("--updates")?,
             "--warmup" => args.warmup = value("--warmup")?.parse().context("--warmup")?,
+            "--top-ops" => args.top_ops = value("--top-ops")?.parse().context("--top-ops")?,
             "--tasks-per-update" => {
                 let n: usize = value("--tasks-per-update")?
                     .parse()
@@ -81,6 +86,14 @@ fn parse_args() -> Result<Args> {
         bail!("--updates must be at least 1");
     }
     Ok(args)
+}
+
+/// The process's peak resident set (VmHWM), in MiB.
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
 }
 
 /// One round of `tasks_per_update` tasks, and how long acting took.
@@ -125,6 +138,17 @@ fn main() -> Result<()> {
         cfg.ppo.minibatches,
         args.updates
     );
+    let params = |vs: &tch::nn::VarStore| -> i64 {
+        vs.trainable_variables()
+            .iter()
+            .map(|t| t.numel() as i64)
+            .sum()
+    };
+    println!(
+        "parameters: agent {} (what actors run), decoders and heads {}",
+        params(&learner.agent.vs),
+        params(&learner.decoders_vs)
+    );
     learner.profile = Some(Sections::new(None));
     for _ in 0..args.warmup {
         let (tasks, _) = collect(&learner, &mut sampler)?;
@@ -154,10 +178,13 @@ fn main() -> Result<()> {
     let act_ops = torch_opcount::count() - before;
     let counted_frames = frames_of(&tasks);
     learner.profile = Some(Sections::new(Some(torch_opcount::count)));
+    torch_opcount::timing(true);
     let t0 = Instant::now();
     learner.update(&tasks);
     let counted_time = t0.elapsed();
+    torch_opcount::timing(false);
     torch_opcount::disable();
+    let op_table = torch_opcount::table(args.top_ops);
     let counted = learner.profile.take().expect("profile set");
 
     let n = args.updates as f64;
@@ -217,9 +244,28 @@ fn main() -> Result<()> {
         total_ops as f64 / counted_frames.max(1) as f64,
         act_ops as f64 / counted_frames.max(1) as f64,
     );
+    if let Some(mib) = peak_rss_mib() {
+        println!("peak RSS {mib:.0} MiB");
+    }
     println!(
-        "(op counter on: that update ran at {:.0} frames/s)",
+        "(op counter and timer on: that update ran at {:.0} frames/s)",
         counted_frames as f64 / counted_time.as_secs_f64()
     );
+    let counted_ms = counted_time.as_secs_f64() * 1e3;
+    println!(
+        "\n{:<44} {:>8} {:>9} {:>7} {:>7}",
+        "operator or autograd node (counted update)", "calls", "ms", "share", "µs/call"
+    );
+    for row in &op_table {
+        let ms = row.time.as_secs_f64() * 1e3;
+        println!(
+            "{:<44} {:>8} {:>9.1} {:>6.1}% {:>7.1}",
+            row.name,
+            row.calls,
+            ms,
+            100.0 * ms / counted_ms,
+            ms * 1e3 / row.calls.max(1) as f64
+        );
+    }
     Ok(())
 }

@@ -74,7 +74,15 @@ mod tidy {
             .parent()
             .expect("workspace root");
         let mut files = Vec::new();
-        for krate in ["minigrid", "common", "actor", "learner", "tests", "python"] {
+        for krate in [
+            "minigrid",
+            "common",
+            "actor",
+            "learner",
+            "tests",
+            "python",
+            "tools/torch-opcount",
+        ] {
             rust_files(&root.join(krate), &mut files);
         }
         assert!(files.len() > 20, "found only {} files", files.len());

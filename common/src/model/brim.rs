@@ -309,8 +309,9 @@ impl FusedLevels {
         candidates.push(self.null_kv.shallow_clone());
         let kv = Tensor::cat(&candidates, 1); // [L, C+1, key+value, N]
         let c1 = kv.size()[1];
-        let keys = kv.narrow(2, 0, key).unsqueeze(1); // [L, 1, C+1, key, N]
-        let values = kv.narrow(2, key, value).unsqueeze(1);
+        let kv = kv.split_with_sizes([key, value], 2);
+        let keys = kv[0].unsqueeze(1); // [L, 1, C+1, key, N]
+        let values = kv[1].unsqueeze(1);
         // Scores [L, U, C+1, N]; the null input (zero key) scores 0.
         let q = self.query.bmm(h).view([l, u, 1, key, n]);
         let scores = (q * keys).sum_dim_intlist(3, false, Kind::Float);
@@ -337,7 +338,8 @@ impl FusedLevels {
             .bmm(&h_new)
             .view([l, u, 3, heads, d, n])
             .permute([2, 0, 3, 1, 4, 5]);
-        let (cq, ck, cv) = (qkv.get(0), qkv.get(1), qkv.get(2));
+        let qkv = qkv.unbind(0);
+        let (cq, ck, cv) = (&qkv[0], &qkv[1], &qkv[2]);
         // [L, heads, U_query, U_key, N]
         let att = (cq.unsqueeze(3) * ck.unsqueeze(2))
             .sum_dim_intlist(4, false, Kind::Float)

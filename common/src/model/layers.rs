@@ -333,10 +333,14 @@ pub fn gru_update(gi: &Tensor, gh: &Tensor, h: &Tensor, hidden: i64) -> Tensor {
 /// `gru_update` with the gates along axis `dim` (the fused BRIM cell keeps
 /// the batch innermost).
 pub fn gru_update_along(gi: &Tensor, gh: &Tensor, h: &Tensor, hidden: i64, dim: i64) -> Tensor {
-    let rz = (gi.narrow(dim, 0, 2 * hidden) + gh.narrow(dim, 0, 2 * hidden)).sigmoid();
-    let r = rz.narrow(dim, 0, hidden);
-    let z = rz.narrow(dim, hidden, hidden);
-    let n = (gi.narrow(dim, 2 * hidden, hidden) + r * gh.narrow(dim, 2 * hidden, hidden)).tanh();
+    // Splits, not narrows: a split is one autograd node whose backward is one
+    // cat, where each narrow's backward fills a zero tensor of the whole
+    // input (docs/performance.md).
+    let gi = gi.split_with_sizes([2 * hidden, hidden], dim);
+    let gh = gh.split_with_sizes([2 * hidden, hidden], dim);
+    let rz = (&gi[0] + &gh[0]).sigmoid().chunk(2, dim);
+    let (r, z) = (&rz[0], &rz[1]);
+    let n = (&gi[1] + r * &gh[1]).tanh();
     // (1 − z)·n + z·h  ==  n + z·(h − n)
     &n + z * (h - &n)
 }
