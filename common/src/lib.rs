@@ -15,9 +15,3 @@ pub mod model;
 pub mod rollout;
 pub mod sampler;
 pub mod wire;
-
-/// The engine crate, re-exported for the two modules that still name it
-/// `common::minigrid` / `crate::minigrid` (`model::tests` and the learner's
-/// `update`, both under concurrent edit when the engine moved out). New code
-/// names `minigrid` directly; this line goes once those two files do too.
-pub use minigrid;

@@ -17,12 +17,12 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use common::minigrid::lookup;
 use common::rollout::TaskTrajectory;
 use common::sampler::{Sampler, SeedStream};
 use learner::config::TrainConfig;
 use learner::profile::Sections;
 use learner::update::Learner;
+use minigrid::lookup;
 use tch::Device;
 
 struct Args {

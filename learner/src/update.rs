@@ -12,7 +12,6 @@
 
 use std::collections::BTreeMap;
 
-use common::minigrid::splitmix::SplitMix64;
 use common::model::decoders::Decoders;
 use common::model::layers::RunningNorm;
 use common::model::{
@@ -20,6 +19,7 @@ use common::model::{
     SequenceOutput, GROUP_HEBB_META, GROUP_MODEL, GROUP_POLICY, OBS_DIM,
 };
 use common::rollout::TaskTrajectory;
+use minigrid::splitmix::SplitMix64;
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::batch::{per_task_to_tensor, tensor_to_per_task, TaskBatch};
@@ -1154,8 +1154,8 @@ fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use common::minigrid::lookup;
     use common::sampler::{Sampler, SeedStream};
+    use minigrid::lookup;
 
     fn tiny(variant: &str, env: &str) -> TrainConfig {
         let text = format!(

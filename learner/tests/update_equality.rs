@@ -74,8 +74,8 @@ fn collect(learner: &Learner, first_seed: u64) -> Vec<TaskTrajectory> {
     tasks
 }
 
-fn minigrid_spec(id: &str) -> common::minigrid::EnvSpec {
-    common::minigrid::lookup(id).expect("env id")
+fn minigrid_spec(id: &str) -> minigrid::EnvSpec {
+    minigrid::lookup(id).expect("env id")
 }
 
 /// Every weight and buffer of the agent and the training heads, by name.

@@ -507,8 +507,8 @@ fn consolidation_uses_the_raw_meta_parameters_and_normalised_keys_and_values() {
 /// Plays one task per seed on `env_id` with the untrained model (every slot
 /// of one batch) and returns the largest |W| seen after any consolidation.
 fn largest_hebbian_weight(env_id: &str, seeds: u64) -> f64 {
-    use crate::minigrid::{lookup, Action};
     use crate::sampler::Lockstep;
+    use minigrid::{lookup, Action};
     let spec = lookup(env_id).expect("env");
     let cfg = ModelConfig::preset("bimrl", i64::from(spec.max_steps)).expect("bimrl");
     let agent = Agent::new(&cfg, CPU, 9);
@@ -517,7 +517,7 @@ fn largest_hebbian_weight(env_id: &str, seeds: u64) -> f64 {
     let mut state = agent.model.initial_state(seeds.len() as i64, CPU);
     // Uniformly random play from a local stream: diverse keys, and no draw
     // from libtorch's shared generator (tests run in parallel).
-    let mut rng = crate::minigrid::splitmix::SplitMix64::for_seed(5);
+    let mut rng = minigrid::splitmix::SplitMix64::for_seed(5);
     let mut largest = 0f64;
     let mut consolidations = 0;
     while !play.finished() {
