@@ -419,42 +419,58 @@ impl TrainConfig {
 }
 
 /// Per-variant changes to the defaults (the baselines' own hyperparameters,
-/// bimrl-spec.md §7 and §9).
-///
-/// Sources (paths in the authors' repositories):
-/// - `varibad`: BIMRL `config/gridworld/args_base2final_exploration_varibad.py`
-///   (c_ext 1, entropy 0.1, kl_weight 1, GRU 128, `norm_rew_for_policy=True`;
-///   also lmzintgraf/varibad `config/gridworld/args_grid_varibad.py`).
-/// - `hyperx`: the VariBAD settings plus HyperX's bonuses (lmzintgraf/hyperx
-///   `exploration/exploration_bonus.py`, `config/rooms/args_room_hyperx.py`:
-///   `norm_rew_for_policy=True`, `weight_exploration_bonus_vae_error=1`,
-///   `rew_loss_coeff=1`, bonuses annealed linearly in frames).
-/// - `varibad-bebold`: BIMRL `config/gridworld/args_base2final_exploration_BIMRL.py`
-///   (which despite its name runs VariBAD + BeBold): entropy 0.01 (line 61),
-///   kl_weight 0.1 (95), GRU 200 (105), c_ext 100 (211), BeBold scale 0.5
-///   (371), no reward normalisation (34).
-/// - `bimrl-no-hebbian`: the full model with the episodic memory only (our
-///   ablation; the L2 penalty on A, B has nothing to act on).
+/// bimrl-spec.md §7 and §9): one TOML file per variant under
+/// `configs/variants/`, each citing its sources in the authors' code. What a
+/// variant changes in the model (sizes, levels, memory, bonus) is its model
+/// preset, in `common::model::config`.
+const VARIANT_FILES: [(&str, &str); 9] = [
+    ("bimrl", include_str!("../../configs/variants/bimrl.toml")),
+    (
+        "bimrl-no-value-pred",
+        include_str!("../../configs/variants/bimrl-no-value-pred.toml"),
+    ),
+    (
+        "bimrl-no-nstep",
+        include_str!("../../configs/variants/bimrl-no-nstep.toml"),
+    ),
+    (
+        "bimrl-no-hebbian",
+        include_str!("../../configs/variants/bimrl-no-hebbian.toml"),
+    ),
+    (
+        "bimrl-no-memory",
+        include_str!("../../configs/variants/bimrl-no-memory.toml"),
+    ),
+    (
+        "varibad",
+        include_str!("../../configs/variants/varibad.toml"),
+    ),
+    ("hyperx", include_str!("../../configs/variants/hyperx.toml")),
+    (
+        "varibad-bebold",
+        include_str!("../../configs/variants/varibad-bebold.toml"),
+    ),
+    ("rl2", include_str!("../../configs/variants/rl2.toml")),
+];
+
+/// The variant's overrides with its name set in `[run]`.
 fn variant_overrides(variant: &str) -> Result<String, TrainConfigError> {
-    let text = match variant {
-        "bimrl" | "bimrl-no-value-pred" | "bimrl-no-nstep" => "",
-        "bimrl-no-hebbian" => "[memory_loss]\nhebb_l2 = 0.0\n",
-        "bimrl-no-memory" => "[memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[reward]\ncuriosity_beta = 0.0\n",
-        "varibad" | "hyperx" => {
-            "[reward]\nextrinsic_scale = 1.0\ncuriosity_beta = 0.0\nnormalize_for_policy = true\n[ppo]\nentropy_coef = 0.1\n\
-             [elbo]\nkl_weight = 1.0\n[memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
-        }
-        "varibad-bebold" => {
-            "[reward]\nextrinsic_scale = 100.0\ncuriosity_beta = 0.0\n[ppo]\nentropy_coef = 0.01\n[elbo]\nkl_weight = 0.1\n\
-             [memory_loss]\nretrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
-        }
-        "rl2" => {
-            "[reward]\nextrinsic_scale = 1.0\ncuriosity_beta = 0.0\n[elbo]\ncoef = 0.0\n[memory_loss]\n\
-             retrieval_coef = 0.0\nhebb_l2 = 0.0\n[value_prediction]\ncoef = 0.0\n"
-        }
-        other => return Err(TrainConfigError::Model(common::model::ConfigError::UnknownPreset(other.to_owned()))),
+    let Some((_, text)) = VARIANT_FILES.iter().find(|(name, _)| *name == variant) else {
+        return Err(TrainConfigError::Model(
+            common::model::ConfigError::UnknownPreset(variant.to_owned()),
+        ));
     };
-    Ok(format!("[run]\nvariant = \"{variant}\"\n{text}"))
+    let mut value: toml::Value =
+        toml::from_str(text).map_err(|e| TrainConfigError::Parse(format!("{variant}: {e}")))?;
+    if let Some(table) = value.as_table_mut() {
+        let run = table
+            .entry("run")
+            .or_insert_with(|| toml::Value::Table(Default::default()));
+        if let Some(run) = run.as_table_mut() {
+            run.insert("variant".into(), toml::Value::String(variant.to_owned()));
+        }
+    }
+    Ok(toml::to_string(&value).expect("a TOML value serialises"))
 }
 
 #[cfg(test)]
@@ -469,6 +485,33 @@ mod tests {
             let back: TrainConfig = toml::from_str(&cfg.to_toml()).expect("round trip");
             assert_eq!(back, cfg);
         }
+    }
+
+    #[test]
+    fn every_preset_has_one_variant_file_and_every_file_a_preset() {
+        let names: Vec<&str> = VARIANT_FILES.iter().map(|(n, _)| *n).collect();
+        let mut presets = common::model::PRESETS.to_vec();
+        let mut listed = names.clone();
+        presets.sort_unstable();
+        listed.sort_unstable();
+        assert_eq!(listed, presets);
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/variants");
+        let mut on_disk: Vec<String> = std::fs::read_dir(&dir)
+            .expect("configs/variants")
+            .filter_map(|e| e.ok())
+            .filter_map(|e| {
+                e.file_name()
+                    .to_str()?
+                    .strip_suffix(".toml")
+                    .map(str::to_owned)
+            })
+            .collect();
+        on_disk.sort_unstable();
+        assert_eq!(
+            on_disk, listed,
+            "a file in configs/variants/ that no variant reads"
+        );
+        assert!(TrainConfig::for_variant("bimrl-typo").is_err());
     }
 
     #[test]
