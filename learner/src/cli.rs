@@ -120,6 +120,15 @@ pub enum Command {
         /// List the runs and their state, start nothing.
         #[arg(long)]
         dry_run: bool,
+        /// Only the runs of these env ids (comma-separated; default all).
+        #[arg(long, value_delimiter = ',')]
+        tasks: Vec<String>,
+        /// Only the runs of these variants (comma-separated; default all).
+        #[arg(long, value_delimiter = ',')]
+        variants: Vec<String>,
+        /// Only the runs of these seeds (comma-separated; default all).
+        #[arg(long, value_delimiter = ',')]
+        seeds: Vec<i64>,
         /// Seconds between progress tables when stdout is not a terminal.
         #[arg(long, default_value_t = 60)]
         table_every: u64,
@@ -247,10 +256,18 @@ pub fn run(args: Args) -> Result<()> {
             spec,
             jobs,
             dry_run,
+            tasks,
+            variants,
+            seeds,
             table_every,
         }) => {
             let opts = crate::study::StudyOptions {
                 jobs: *jobs,
+                only: crate::study::RunFilter {
+                    tasks: tasks.clone(),
+                    variants: variants.clone(),
+                    seeds: seeds.clone(),
+                },
                 learner_bin: std::env::current_exe().context("locating the learner binary")?,
                 table_every: Duration::from_secs(*table_every),
                 dry_run: *dry_run,

@@ -293,12 +293,76 @@ fn live_lock(dir: &Path) -> Option<u32> {
 pub struct StudyOptions {
     /// Runs at a time (overrides the spec's).
     pub jobs: Option<usize>,
+    /// Only these of the spec's runs (empty lists select all).
+    pub only: RunFilter,
     /// The `learner` binary the children run.
     pub learner_bin: PathBuf,
     /// Seconds between table redraws when stdout is not a terminal.
     pub table_every: Duration,
     /// Only list the runs and their state.
     pub dry_run: bool,
+}
+
+/// A subset of a study's runs: those whose task, variant and seed are each
+/// in its list (an empty list takes every value).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RunFilter {
+    /// Env ids.
+    pub tasks: Vec<String>,
+    /// Variants.
+    pub variants: Vec<String>,
+    /// Seeds.
+    pub seeds: Vec<i64>,
+}
+
+impl RunFilter {
+    /// The runs of `runs` it selects, in the spec's order; a value that no
+    /// run of the spec has is an error naming it (a typo must not silently
+    /// select nothing).
+    pub fn select(&self, runs: Vec<StudyRun>) -> Result<Vec<StudyRun>> {
+        fn check<T: PartialEq + std::fmt::Display>(
+            flag: &str,
+            wanted: &[T],
+            have: Vec<&T>,
+        ) -> Result<()> {
+            for w in wanted {
+                if !have.contains(&w) {
+                    let mut known: Vec<String> = have.iter().map(|h| h.to_string()).collect();
+                    known.sort_unstable();
+                    known.dedup();
+                    bail!(
+                        "{flag} {w}: no run of the study has it (the spec's: {})",
+                        known.join(", ")
+                    );
+                }
+            }
+            Ok(())
+        }
+        check(
+            "--tasks",
+            &self.tasks,
+            runs.iter().map(|r| &r.task).collect(),
+        )?;
+        check(
+            "--variants",
+            &self.variants,
+            runs.iter().map(|r| &r.variant).collect(),
+        )?;
+        check(
+            "--seeds",
+            &self.seeds,
+            runs.iter().map(|r| &r.seed).collect(),
+        )?;
+        let takes = |list: &[String], v: &String| list.is_empty() || list.contains(v);
+        Ok(runs
+            .into_iter()
+            .filter(|r| {
+                takes(&self.tasks, &r.task)
+                    && takes(&self.variants, &r.variant)
+                    && (self.seeds.is_empty() || self.seeds.contains(&r.seed))
+            })
+            .collect())
+    }
 }
 
 /// Runs the study in `spec_path`; returns once every run is done or failed
@@ -308,7 +372,7 @@ pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
     let spec = StudySpec::load(spec_path)?;
     let base = spec_path.parent().unwrap_or(Path::new("."));
     let out = base.join(&spec.out_dir);
-    let runs = spec.runs();
+    let runs = opts.only.select(spec.runs())?;
     let jobs = opts
         .jobs
         .or(spec.jobs)
@@ -605,6 +669,34 @@ epochs = 1
             extra.dir(Path::new("o")),
             Path::new("o/MiniGrid-Empty-5x5-v0/rl2/seed-3")
         );
+    }
+
+    #[test]
+    fn a_filter_selects_a_subset_and_refuses_values_the_spec_lacks() {
+        let spec = StudySpec::parse(SPEC).expect("spec");
+        let all = spec.runs();
+        let only_rl2 = RunFilter {
+            variants: vec!["rl2".into()],
+            ..RunFilter::default()
+        };
+        let picked = only_rl2.select(all.clone()).expect("rl2 runs");
+        assert!(!picked.is_empty() && picked.len() < all.len());
+        assert!(picked.iter().all(|r| r.variant == "rl2"));
+        assert_eq!(RunFilter::default().select(all.clone()).expect("all"), all);
+        let seed = all[0].seed;
+        let by_seed = RunFilter {
+            seeds: vec![seed],
+            ..RunFilter::default()
+        }
+        .select(all.clone())
+        .expect("seed");
+        assert!(by_seed.iter().all(|r| r.seed == seed));
+        let typo = RunFilter {
+            variants: vec!["rl3".into()],
+            ..RunFilter::default()
+        };
+        let err = format!("{:#}", typo.select(all).unwrap_err());
+        assert!(err.contains("--variants rl3"), "{err}");
     }
 
     #[test]
