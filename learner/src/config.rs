@@ -308,11 +308,7 @@ impl TrainConfig {
     ) -> Result<TrainConfig, TrainConfigError> {
         let mut value: toml::Value =
             toml::from_str(DEFAULT_TOML).map_err(|e| TrainConfigError::Parse(e.to_string()))?;
-        merge(
-            &mut value,
-            toml::from_str(&variant_overrides(variant)?)
-                .map_err(|e| TrainConfigError::Parse(e.to_string()))?,
-        );
+        merge(&mut value, variant_overrides(variant)?);
         if let Some(text) = user_toml {
             merge(
                 &mut value,
@@ -454,7 +450,7 @@ const VARIANT_FILES: [(&str, &str); 9] = [
 ];
 
 /// The variant's overrides with its name set in `[run]`.
-fn variant_overrides(variant: &str) -> Result<String, TrainConfigError> {
+fn variant_overrides(variant: &str) -> Result<toml::Value, TrainConfigError> {
     let Some((_, text)) = VARIANT_FILES.iter().find(|(name, _)| *name == variant) else {
         return Err(TrainConfigError::Model(
             common::model::ConfigError::UnknownPreset(variant.to_owned()),
@@ -470,7 +466,7 @@ fn variant_overrides(variant: &str) -> Result<String, TrainConfigError> {
             run.insert("variant".into(), toml::Value::String(variant.to_owned()));
         }
     }
-    Ok(toml::to_string(&value).expect("a TOML value serialises"))
+    Ok(value)
 }
 
 #[cfg(test)]
