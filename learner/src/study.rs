@@ -353,13 +353,15 @@ impl RunFilter {
             &self.seeds,
             runs.iter().map(|r| &r.seed).collect(),
         )?;
-        let takes = |list: &[String], v: &String| list.is_empty() || list.contains(v);
+        fn takes<T: PartialEq>(list: &[T], v: &T) -> bool {
+            list.is_empty() || list.contains(v)
+        }
         Ok(runs
             .into_iter()
             .filter(|r| {
                 takes(&self.tasks, &r.task)
                     && takes(&self.variants, &r.variant)
-                    && (self.seeds.is_empty() || self.seeds.contains(&r.seed))
+                    && takes(&self.seeds, &r.seed)
             })
             .collect())
     }

@@ -55,7 +55,7 @@ fn config(variant: &str) -> TrainConfig {
 }
 
 fn collect(learner: &Learner, first_seed: u64) -> Vec<TaskTrajectory> {
-    let spec = minigrid_spec(&learner.cfg.run.env_id);
+    let spec = minigrid::lookup(&learner.cfg.run.env_id).expect("env id");
     let n = learner.cfg.sampler.tasks_per_update;
     let mut sampler = Sampler::new(
         &learner.agent.model,
@@ -72,10 +72,6 @@ fn collect(learner: &Learner, first_seed: u64) -> Vec<TaskTrajectory> {
         })
         .expect("acting");
     tasks
-}
-
-fn minigrid_spec(id: &str) -> minigrid::EnvSpec {
-    minigrid::lookup(id).expect("env id")
 }
 
 /// Every weight and buffer of the agent and the training heads, by name.
