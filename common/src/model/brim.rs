@@ -474,16 +474,31 @@ mod tests {
                 b.bounded_state = bounded;
             }
             let agent = Agent::new(&cfg, CPU, 3);
+            // Weights and inputs from a fixed stream, not libtorch's global
+            // RNG, which tests on other threads draw from concurrently.
+            let mut rng = minigrid::splitmix::SplitMix64::for_seed(1);
+            let mut pattern = |shape: &[i64]| {
+                let len: i64 = shape.iter().product();
+                let v: Vec<f32> = (0..len)
+                    .map(|_| (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0)
+                    .collect();
+                Tensor::from_slice(&v).reshape(shape)
+            };
+            tch::no_grad(|| {
+                for (_, mut v) in agent.vs.variables() {
+                    let fill = pattern(&v.size()) * 0.3;
+                    v.copy_(&fill);
+                }
+            });
             let lv = levels(&agent);
             let n = 5;
-            tch::manual_seed(1);
             let xs: Vec<Tensor> = lv
                 .iter()
-                .map(|l| Tensor::randn([n, l.cell.key.ws.size()[1]], (Kind::Float, CPU)))
+                .map(|l| pattern(&[n, l.cell.key.ws.size()[1]]) * 1.5)
                 .collect();
             let hs: Vec<Tensor> = lv
                 .iter()
-                .map(|l| Tensor::randn([l.cell.units, n, l.cell.hidden], (Kind::Float, CPU)))
+                .map(|l| pattern(&[l.cell.units, n, l.cell.hidden]) * 1.5)
                 .collect();
             let fused = FusedLevels::new(&lv, n, CPU);
             let x_kv = Tensor::stack(
