@@ -27,6 +27,8 @@ if [[ ${1:-} != --force && -f $stamp && $(cat "$stamp") == "$want" ]] &&
     exit 0
 fi
 wheels=$CARGO_TARGET_DIR/wheels
+# A fresh CARGO_TARGET_DIR (first build on a machine) does not exist yet.
+mkdir -p "$wheels"
 rm -f "$wheels"/bimrl_minigrid-*.whl
 say "building the bimrl_minigrid wheel (maturin, release)"
 "$BIMRL_PY_VENV/bin/maturin" build --release --manifest-path python/Cargo.toml \

@@ -47,10 +47,11 @@ else
     say "reference MiniGrid venv installed"
 fi
 
-py_pins=(maturin==1.16.0 pytest==9.2.0 minigrid==3.3.0 gymnasium==1.4.0 numpy==2.4.6)
+# tensorboard: its event reader checks the learner's event files (learner/tests/tensorboard_events.rs).
+py_pins=(maturin==1.16.0 pytest==9.2.0 minigrid==3.3.0 gymnasium==1.4.0 numpy==2.4.6 tensorboard==2.22.0)
 py_ok() {
-    [[ -x $BIMRL_PY_VENV/bin/maturin ]] && "$BIMRL_PY_VENV/bin/python" -c 'import minigrid, gymnasium, numpy, pytest
-assert (minigrid.__version__, gymnasium.__version__, numpy.__version__, pytest.__version__) == ("3.3.0", "1.4.0", "2.4.6", "9.2.0")' 2>/dev/null
+    [[ -x $BIMRL_PY_VENV/bin/maturin ]] && "$BIMRL_PY_VENV/bin/python" -c 'import minigrid, gymnasium, numpy, pytest, tensorboard
+assert (minigrid.__version__, gymnasium.__version__, numpy.__version__, pytest.__version__, tensorboard.__version__) == ("3.3.0", "1.4.0", "2.4.6", "9.2.0", "2.22.0")' 2>/dev/null
 }
 
 if py_ok; then

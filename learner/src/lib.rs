@@ -35,6 +35,7 @@ pub mod recorder;
 pub mod report;
 pub mod service;
 pub mod study;
+pub mod tensorboard;
 pub mod trainer;
 pub mod update;
 

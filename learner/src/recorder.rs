@@ -3,8 +3,9 @@
 //! per held-out evaluation and action mode), periodic checkpoints, and at the
 //! end of the budget the final evaluation (`final_eval.csv`, the same
 //! held-out tasks for every run, so runs compare task for task), the final
-//! weights and the learning-curve PNG. A resumed run appends to its CSVs and
-//! rebuilds its curve from `eval.csv`.
+//! weights and the learning-curve PNG; and the same scalars as TensorBoard
+//! event files (`events.out.tfevents.*`). A resumed run appends to its CSVs,
+//! rebuilds its curve from `eval.csv` and starts a new event file.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
@@ -17,6 +18,7 @@ use tch::Device;
 use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::eval::{eval_csv_header, eval_csv_row, evaluate_pair, EvalPair, EvalResult, EvalRow};
+use crate::tensorboard::EventWriter;
 use crate::trainer::{csv_header, write_csv_row, CurvePoint};
 use crate::update::{Learner, UpdateStats};
 
@@ -47,6 +49,7 @@ pub struct RunRecorder {
     checkpoints: CheckpointPolicy,
     csv: File,
     eval_csv: File,
+    events: EventWriter,
     curve: Vec<CurvePoint>,
     last_eval: Option<EvalPair>,
     last_checkpoint: u64,
@@ -92,6 +95,7 @@ impl RunRecorder {
             &eval_csv_header(episodes),
             learner.updates,
         )?;
+        let events = EventWriter::create(run_dir, resumed.then_some(learner.frames))?;
         Ok(RunRecorder {
             spec: lookup(&cfg.run.env_id)?,
             cfg: cfg.clone(),
@@ -101,6 +105,7 @@ impl RunRecorder {
             checkpoints,
             csv,
             eval_csv,
+            events,
             last_eval: curve.last().map(|p| EvalPair {
                 greedy: p.eval.clone(),
                 sampled: p.sampled.clone(),
@@ -202,6 +207,7 @@ impl RunRecorder {
             stats,
         )?;
         self.csv.flush()?;
+        self.write_events(learner.frames, fps, train_returns, ran.as_ref(), stats)?;
         if self.checkpoints.every > 0 && learner.updates % self.checkpoints.every == 0 {
             // A failed write (disk full, I/O error) leaves the older
             // checkpoints as they were; training goes on.
@@ -211,6 +217,39 @@ impl RunRecorder {
             }
         }
         Ok(ran)
+    }
+
+    /// The update's scalars (and the evaluation's, when one ran) as one
+    /// TensorBoard event at `frames`.
+    fn write_events(
+        &mut self,
+        frames: u64,
+        fps: f64,
+        train_returns: &[f64],
+        eval: Option<&EvalPair>,
+        stats: &UpdateStats,
+    ) -> Result<()> {
+        let mut values: Vec<(String, f64)> = vec![("perf/fps".to_owned(), fps)];
+        for (k, r) in train_returns.iter().enumerate() {
+            values.push((format!("train/return_ep{}", k + 1), *r));
+        }
+        if let Some(pair) = eval {
+            for (mode, r) in [("greedy", &pair.greedy), ("sampled", &pair.sampled)] {
+                for (what, per_episode) in [
+                    ("return", &r.returns),
+                    ("success", &r.success),
+                    ("length", &r.lengths),
+                ] {
+                    for (k, v) in per_episode.iter().enumerate() {
+                        values.push((format!("eval_{mode}/{what}_ep{}", k + 1), *v));
+                    }
+                }
+            }
+        }
+        values.extend(stats.iter().map(|(k, v)| ((*k).to_owned(), *v)));
+        self.events
+            .scalars(frames, values.iter().map(|(k, v)| (k.as_str(), *v)))?;
+        self.events.flush()
     }
 
     /// Writes a checkpoint now.
