@@ -1,4 +1,5 @@
-# BIMRL on one machine: one learner, N actors (`--scale actor=N`).
+# BIMRL on one machine: one learner, N actors (`--scale actor=N`), and a
+# Prometheus that scrapes the learner and evaluates the BIMRL rules.
 #
 #   cp deploy/compose.env.example deploy/compose.env    # then set a real token
 #   deploy/docker/stage.sh                              # build context: docker/stage/cpu
@@ -9,9 +10,9 @@
 # `name:`, `develop:` or other post-1.29 keys). Everything a run changes is an
 # environment variable with a default (from the shell or deploy/.env):
 #
-#   BIMRL_BASE_IMAGE     base image of both images (debian:bookworm-slim; without a
+#   BIMRL_BASE_IMAGE     base image of all three images (debian:bookworm-slim; without a
 #                        registry: bimrl/debian-base:bookworm from base-image/build-base.sh)
-#   BIMRL_IMAGE_TAG      tag of bimrl/learner and bimrl/actor (local)
+#   BIMRL_IMAGE_TAG      tag of bimrl/learner, bimrl/actor and bimrl/prometheus (local)
 #   BIMRL_STAGE_DIR      build context made by docker/stage.sh (docker/stage/cpu)
 #   BIMRL_ENV_FILE       env file with BIMRL_AUTH_TOKEN (compose.env)
 #   BIMRL_CONFIG         learner config TOML mounted at /etc/bimrl/bimrl.toml
@@ -21,6 +22,10 @@
 #   BIMRL_NUM_ENVS       env slots per actor (16)
 #   BIMRL_ACTOR_THREADS  sampler threads per actor (1)
 #   BIMRL_HEALTH_INTERVAL  learner health-check interval (10s)
+#   BIMRL_PROMETHEUS_PORT  host port of Prometheus's web UI and API, bound to
+#                        127.0.0.1 only (9091)
+#   BIMRL_SCRAPE_INTERVAL  Prometheus's scrape and rule-evaluation interval
+#                        (empty: prometheus/prometheus.yml's 15s)
 #
 # Relative paths are relative to this folder.
 
@@ -108,5 +113,42 @@ services:
     tmpfs:
       - /tmp
 
+  # Prometheus 2.42 from Debian's package (prometheus/Dockerfile), scraping
+  # learner:9090 (prometheus/prometheus.yml) and evaluating the recording and
+  # alert rules of k8s/base/prometheus-rules.yaml (the one copy, also the
+  # Kubernetes ConfigMap). Actors expose no metrics, so they are not scraped.
+  prometheus:
+    image: bimrl/prometheus:${BIMRL_IMAGE_TAG:-local}
+    build:
+      context: prometheus
+      args:
+        BASE_IMAGE: ${BIMRL_BASE_IMAGE:-debian:bookworm-slim}
+    environment:
+      # Empty: the intervals in prometheus.yml (15s).
+      BIMRL_SCRAPE_INTERVAL: ${BIMRL_SCRAPE_INTERVAL:-}
+    volumes:
+      # The TSDB (15 days by default): survives `down` / `up`; `down -v`
+      # deletes it.
+      - prometheus-data:/var/lib/prometheus/metrics2
+      - ./prometheus/prometheus.yml:/etc/bimrl/prometheus/prometheus.yml:ro
+      - ./k8s/base/prometheus-rules.yaml:/etc/bimrl/prometheus/rules/bimrl.yaml:ro
+    ports:
+      # Web UI and HTTP API for this host only.
+      - 127.0.0.1:${BIMRL_PROMETHEUS_PORT:-9091}:9090
+    healthcheck:
+      # The entry point asks /-/ready (the image has no HTTP client).
+      test: ["CMD", "/usr/local/bin/bimrl-prometheus", "--health-check"]
+      interval: ${BIMRL_HEALTH_INTERVAL:-10s}
+      timeout: 5s
+      retries: 3
+      start_period: 30s
+    # No depends_on: the learner target shows as down until the learner
+    # answers, and a learner restart is visible as a gap, not a restart here.
+    restart: unless-stopped
+    read_only: true
+    tmpfs:
+      - /tmp
+
 volumes:
   learner-run:
+  prometheus-data:

@@ -2,24 +2,36 @@
 # End-to-end test of deploy/compose.yaml on this machine's Docker engine:
 #   1. builds the local base image if missing, stages the release binaries
 #      (docker/stage.sh, only when they are newer than the staging), builds
-#      both images through compose with a test-only tag;
-#   2. starts the learner + 2 actors with a tiny config (rl2 on
+#      the three images (learner, actor, prometheus) through compose with a
+#      test-only tag; checks the Prometheus config and rules with the image's
+#      promtool (`check config`, `check rules`, and the rule unit tests in
+#      prometheus/rules-test.yaml);
+#   2. starts the learner + 2 actors + Prometheus with a tiny config (rl2 on
 #      MiniGrid-Empty-5x5-v0, 4 tasks per update) and waits until
 #      bimrl_policy_version >= 3 on the metrics endpoint (127.0.0.1 only);
+#      then asks Prometheus's HTTP API (127.0.0.1 only): the learner target is
+#      up at the test's scrape interval, bimrl_frames_total rises between two
+#      queries, every recording rule of k8s/base/prometheus-rules.yaml yields
+#      a finite value (frames/s > 0),
+#      every rule evaluates without error and no alert fires;
 #   3. kills one actor container: bimrl_actors_connected must drop to 1 while
 #      the version keeps rising; starts it again: the gauge must return to 2;
-#   4. stops the learner (SIGTERM -> final checkpoint, exit 0), starts it again:
-#      it must log that it resumed and report a version >= the one before,
-#      with both actors reconnected;
+#   4. stops the learner (SIGTERM -> final checkpoint, exit 0): Prometheus
+#      must see its target down; starts it again: it must log that it resumed
+#      and report a version >= the one before, with both actors reconnected
+#      and the target up again;
 #   5. tears everything down (`down -v`, test images, temp files) from an EXIT
 #      trap, so also on failure or timeout.
-# Nothing leaves the machine: the only traffic is to the containers and to
+# The only traffic leaving the machine is the prometheus image's build, which
+# installs Debian's `prometheus` package from the Debian mirrors (as
+# base-image/build-base.sh does); everything else goes to the containers and
 # 127.0.0.1. Exits 0 with a SKIP line when no Docker engine is reachable.
 #
 # Usage: deploy/test-compose.sh [--keep]     (--keep: leave containers, volume
 #                                              and images for inspection)
 # Environment: TEST_TIMEOUT (overall seconds, default 600), WAIT_TIMEOUT (per
-#              wait, default 120), BIMRL_BASE_IMAGE (default
+#              wait, default 120), SCRAPE_INTERVAL (Prometheus's scrape and
+#              rule-evaluation interval, default 2s), BIMRL_BASE_IMAGE (default
 #              bimrl/debian-base:bookworm, built by base-image/build-base.sh).
 # Needs: the release binaries (cargo build --release -p learner -p actor),
 #        docker, `docker compose` or docker-compose 1.29, curl.
@@ -53,7 +65,8 @@ else
     say "SKIP: neither 'docker compose' nor docker-compose is installed; nothing tested"
     exit 0
 fi
-command -v curl >/dev/null || fail "curl is needed to read the metrics endpoint"
+command -v curl >/dev/null || fail "curl is needed to read the metrics endpoint and Prometheus's API"
+command -v python3 >/dev/null || fail "python3 is needed to pick free ports and read Prometheus's JSON"
 # shellcheck source=/dev/null
 source "$repo_root/scripts/env.sh"
 for bin in learner actor; do
@@ -66,7 +79,14 @@ id="ct$$"
 project="bimrl-$id"
 tmp=$(mktemp -d /tmp/bimrl-compose-test.XXXXXX)
 chmod 755 "$tmp"
-metrics_port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+# Two free ports at once, so that they differ.
+read -r metrics_port prometheus_port < <(python3 -c '
+import socket
+socks = [socket.socket() for _ in range(2)]
+for s in socks:
+    s.bind(("127.0.0.1", 0))
+print(*(s.getsockname()[1] for s in socks))')
+scrape_interval=${SCRAPE_INTERVAL:-2s}
 
 export BIMRL_BASE_IMAGE=${BIMRL_BASE_IMAGE:-bimrl/debian-base:bookworm}
 export BIMRL_IMAGE_TAG=$id
@@ -76,6 +96,8 @@ export BIMRL_METRICS_PORT=$metrics_port
 export BIMRL_NUM_ENVS=4
 export BIMRL_ACTOR_THREADS=1
 export BIMRL_HEALTH_INTERVAL=2s
+export BIMRL_PROMETHEUS_PORT=$prometheus_port
+export BIMRL_SCRAPE_INTERVAL=$scrape_interval
 compose() { "${compose_cmd[@]}" -p "$project" -f "$deploy_dir/compose.yaml" "$@"; }
 
 printf 'BIMRL_AUTH_TOKEN=%s\n' "$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')" >"$BIMRL_ENV_FILE"
@@ -111,9 +133,9 @@ cleanup() {
         compose down -v --remove-orphans --rmi all >/dev/null 2>&1 ||
             say "warning: compose down failed; check: docker ps -a --filter label=com.docker.compose.project=$project"
         # Whatever compose left (an image it did not know about, the network).
-        docker image rm "bimrl/learner:$id" "bimrl/actor:$id" >/dev/null 2>&1 || true
+        docker image rm "bimrl/learner:$id" "bimrl/actor:$id" "bimrl/prometheus:$id" >/dev/null 2>&1 || true
         docker network rm "${project}_default" >/dev/null 2>&1 || true
-        docker volume rm "${project}_learner-run" >/dev/null 2>&1 || true
+        docker volume rm "${project}_learner-run" "${project}_prometheus-data" >/dev/null 2>&1 || true
         rm -rf "$tmp"
     fi
     if ((rc == 0)); then
@@ -160,7 +182,32 @@ healthy() { [[ $(docker inspect -f '{{.State.Health.Status}}' "$1" 2>/dev/null) 
 container_running() { [[ $(docker inspect -f '{{.State.Running}}' "$1" 2>/dev/null) == true ]]; }
 container_gone() { [[ $(docker inspect -f '{{.State.Running}}' "$1" 2>/dev/null) != true ]]; }
 
-say "engine: $(docker version -f '{{.Server.Version}}'), compose: ${compose_cmd[*]} ($("${compose_cmd[@]}" version --short 2>/dev/null || echo '?')), project $project, metrics on 127.0.0.1:$metrics_port"
+# --- Prometheus's HTTP API (127.0.0.1:$prometheus_port) -----------------------
+# Each helper prints nothing when Prometheus does not answer (never aborts).
+prom_get() { curl -sf --max-time 3 "http://127.0.0.1:$prometheus_port/api/v1/$1" "${@:2}" 2>/dev/null || true; }
+# prom_json PYTHON_EXPR: evaluates the expression on the decoded answer `d`
+# read from stdin and prints its value; prints nothing on any error.
+prom_json() { python3 -c "import json, math, sys; d = json.load(sys.stdin); print($1)" 2>/dev/null || true; }
+# The first sample of an instant query (e.g. "123" or "NaN"), or nothing.
+prom_value() {
+    prom_get query -G --data-urlencode "query=$1" |
+        prom_json 'd["data"]["result"][0]["value"][1] if d["data"]["result"] else ""'
+}
+# "<health> <scrape interval>" of the bimrl-learner target, e.g. "up 2s".
+learner_target() {
+    prom_get targets | prom_json '" ".join(next((t["health"], t["discoveredLabels"]["__scrape_interval__"])
+        for t in d["data"]["activeTargets"] if t["labels"]["job"] == "bimrl-learner"))'
+}
+target_health_is() { [[ $(learner_target) == "$1 "* ]]; }
+frames_above() { local f; f=$(prom_value bimrl_frames_total); [[ $f =~ ^[0-9]+$ ]] && ((f > $1)); }
+# A recording rule's newest value is a finite number (> 0 with "positive").
+recorded() {
+    local v
+    v=$(prom_value "$1")
+    [[ -n $v ]] && python3 -c 'import math, sys; v = float(sys.argv[1]); sys.exit(0 if math.isfinite(v) and (v > 0 or sys.argv[2] != "positive") else 1)' "$v" "${2:-}"
+}
+
+say "engine: $(docker version -f '{{.Server.Version}}'), compose: ${compose_cmd[*]} ($("${compose_cmd[@]}" version --short 2>/dev/null || echo '?')), project $project, metrics on 127.0.0.1:$metrics_port, Prometheus on 127.0.0.1:$prometheus_port (scrape every $scrape_interval)"
 
 # --- 1. images --------------------------------------------------------------
 if [[ $BIMRL_BASE_IMAGE == bimrl/debian-base:* ]] && ! docker image inspect "$BIMRL_BASE_IMAGE" >/dev/null 2>&1; then
@@ -177,8 +224,19 @@ else
 fi
 say "building bimrl/learner:$id and bimrl/actor:$id on $BIMRL_BASE_IMAGE"
 compose build >"$tmp/build.log" 2>&1 || { tail -30 "$tmp/build.log"; fail "compose build"; }
-pass "images built"
+pass "images built (bimrl/prometheus:$id: $(grep -o 'prometheus, version [^ ]*' "$tmp/build.log" | head -1))"
 compose config -q || fail "compose config"
+# promtool inside the image: the config as compose mounts it (it loads the
+# rules file too), the rules file, and the rules' unit tests.
+promtool_run() { docker run --rm --network none -v "$deploy_dir:/deploy:ro" --entrypoint promtool "bimrl/prometheus:$id" "$@"; }
+compose run --rm --no-deps --entrypoint promtool prometheus \
+    check config /etc/bimrl/prometheus/prometheus.yml >"$tmp/promtool.log" 2>&1 ||
+    { cat "$tmp/promtool.log"; fail "promtool check config (compose's mounts)"; }
+promtool_run check rules /deploy/k8s/base/prometheus-rules.yaml >>"$tmp/promtool.log" 2>&1 ||
+    { cat "$tmp/promtool.log"; fail "promtool check rules k8s/base/prometheus-rules.yaml"; }
+promtool_run test rules /deploy/prometheus/rules-test.yaml >>"$tmp/promtool.log" 2>&1 ||
+    { cat "$tmp/promtool.log"; fail "promtool test rules prometheus/rules-test.yaml"; }
+pass "promtool: config valid, $(grep -o '[0-9]* rules found' "$tmp/promtool.log" | tail -1), rule unit tests pass"
 
 # --- 2. up: learner + 2 actors ----------------------------------------------
 compose up -d --scale actor=2 >"$tmp/up.log" 2>&1 || { cat "$tmp/up.log"; fail "compose up"; }
@@ -192,6 +250,42 @@ pass "learner healthy; probe prints SERVING"
 wait_for "bimrl_actors_connected == 2" "$wait_timeout" actors_equal 2
 wait_for "bimrl_policy_version >= 3" "$wait_timeout" version_at_least 3
 pass "training: version $(metric bimrl_policy_version) with 2 actors"
+
+# --- 2b. Prometheus scrapes the learner and evaluates the rules --------------
+prometheus_cid=$(compose ps -q prometheus)
+[[ -n $prometheus_cid ]] || fail "no prometheus container"
+wait_for "prometheus healthy (/-/ready)" "$wait_timeout" healthy "$prometheus_cid"
+docker exec "$prometheus_cid" promtool check config /tmp/prometheus.yml >"$tmp/promtool-rendered.log" 2>&1 ||
+    { cat "$tmp/promtool-rendered.log"; fail "promtool check config of the config rendered with BIMRL_SCRAPE_INTERVAL"; }
+wait_for "Prometheus target bimrl-learner up" "$wait_timeout" target_health_is up
+[[ $(learner_target) == "up $scrape_interval" ]] ||
+    fail "learner target is '$(learner_target)', expected 'up $scrape_interval' (BIMRL_SCRAPE_INTERVAL)"
+pass "Prometheus scrapes learner:9090 every $scrape_interval (target up)"
+wait_for "bimrl_frames_total in Prometheus" "$wait_timeout" frames_above -1
+frames_first=$(prom_value bimrl_frames_total)
+wait_for "bimrl_frames_total in Prometheus above $frames_first" "$wait_timeout" frames_above "$frames_first"
+pass "bimrl_frames_total rises in Prometheus: $frames_first -> $(prom_value bimrl_frames_total)"
+# Every rule of the one rules file (names read from it, so a new rule is
+# checked too).
+rules_file=$deploy_dir/k8s/base/prometheus-rules.yaml
+mapfile -t records < <(sed -nE 's/^ *- record: *([^ ]+) *$/\1/p' "$rules_file")
+n_expected=$(grep -cE '^ *- (record|alert):' "$rules_file")
+((${#records[@]} > 0)) || fail "no recording rules found in $rules_file"
+wait_for "instance:bimrl_frames:rate1m > 0" "$wait_timeout" recorded instance:bimrl_frames:rate1m positive
+for rule in "${records[@]}"; do
+    wait_for "$rule finite" "$wait_timeout" recorded "$rule"
+done
+rules_json=$(prom_get rules)
+rule_report=$(prom_json '" ".join(r["name"] + "=" + r["health"] + ("/" + r["state"] if r["type"] == "alerting" else "")
+    for g in d["data"]["groups"] for r in g["rules"])' <<<"$rules_json")
+n_ok=$(prom_json 'sum(r["health"] == "ok" for g in d["data"]["groups"] for r in g["rules"])' <<<"$rules_json")
+n_rules=$(prom_json 'sum(len(g["rules"]) for g in d["data"]["groups"])' <<<"$rules_json")
+if [[ -z $n_rules ]] || ((n_rules != n_expected || n_ok != n_expected)); then
+    fail "expected $n_expected rules, all health ok; got: ${rule_report:-no answer from /api/v1/rules}"
+fi
+firing=$(prom_get alerts | prom_json '" ".join(a["labels"]["alertname"] for a in d["data"]["alerts"] if a["state"] == "firing")')
+[[ -z $firing ]] || fail "alerts firing on a healthy cluster: $firing"
+pass "rules: fps $(prom_value instance:bimrl_frames:rate1m | cut -c1-6)/s, policy lag mean $(prom_value instance:bimrl_policy_lag:mean5m | cut -c1-5) p90 $(prom_value instance:bimrl_policy_lag:p90_5m | cut -c1-5), stale share $(prom_value instance:bimrl_trajectories_stale:ratio5m | cut -c1-5); all $n_rules rules ok, no alert firing"
 
 # --- 3. lose an actor, get it back ------------------------------------------
 mapfile -t actors < <(compose ps -q actor)
@@ -218,6 +312,7 @@ exit_code=$(docker inspect -f '{{.State.ExitCode}}' "$learner_cid")
 grep -q 'checkpoint written' <<<"$(learner_logs)" ||
     fail "no checkpoint line in the learner's log after SIGTERM"
 pass "learner stopped cleanly (exit 0)"
+wait_for "Prometheus target bimrl-learner down while the learner is stopped" "$wait_timeout" target_health_is down
 compose start learner >/dev/null 2>&1
 wait_for "learner healthy again" "$wait_timeout" \
     healthy "$learner_cid"
@@ -226,9 +321,10 @@ grep -q 'resumed' <<<"$(learner_logs)" ||
 wait_for "bimrl_policy_version >= $v_before after the restart" "$wait_timeout" version_at_least "$v_before"
 wait_for "bimrl_actors_connected == 2 after the restart" "$wait_timeout" actors_equal 2
 wait_for "bimrl_policy_version > $v_before (training on)" "$wait_timeout" version_at_least $((v_before + 1))
+wait_for "Prometheus target bimrl-learner up again" "$wait_timeout" target_health_is up
 pass "learner resumed: $(grep -o 'resumed from [^ ]* (update [0-9]*, [0-9]* frames)' <<<"$(learner_logs)" | tail -1); version now $(metric bimrl_policy_version)"
 
 # --- report -----------------------------------------------------------------
-for image in "bimrl/learner:$id" "bimrl/actor:$id" "$BIMRL_BASE_IMAGE"; do
+for image in "bimrl/learner:$id" "bimrl/actor:$id" "bimrl/prometheus:$id" "$BIMRL_BASE_IMAGE"; do
     say "image $image: $(docker image inspect -f '{{.Size}}' "$image" | awk '{ printf "%.0f MB", $1 / 1e6 }')"
 done

@@ -15,8 +15,12 @@ Two layers, both on the output of `kubectl kustomize`:
    policies that select a pod, named target ports that exist, ConfigMaps and
    Secrets that are referenced but not rendered, `$(VAR)` in args with no env
    entry (Kubernetes leaves those unexpanded, silently), probe ports that no
-   container opens, malformed resource quantities, and the project's own rules
-   (non-root pods, CPU and memory requests and limits on every container).
+   container opens, malformed resource quantities, Prometheus scrape
+   annotations that name no container port (or a pod scraped twice, through
+   its Service too), Prometheus rule ConfigMaps whose rules are malformed, and
+   the project's own rules (non-root pods, CPU and memory requests and limits
+   on every container, the learner annotated for scraping and the rules
+   ConfigMap rendered beside it).
 
 `--self-test` then re-checks deliberately broken copies of the same objects
 and fails unless every breakage is caught, so a run also proves that the
@@ -39,6 +43,12 @@ WORKLOAD_KINDS = {"Deployment", "StatefulSet", "DaemonSet", "Job"}
 QUANTITY_RE = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+|[KMGTPE]i|[mkMGTPE])?$")
 VAR_REF_RE = re.compile(r"(?<!\$)\$\(([A-Za-z_][A-Za-z0-9_.-]*)\)")
 PLACEHOLDER_MARK = "REPLACE-ME"
+SCRAPE = "prometheus.io/scrape"
+# ConfigMaps with this label hold Prometheus rule files (one per data key).
+RULES_LABEL = "bimrl.io/prometheus-rules"
+# https://prometheus.io/docs/prometheus/latest/configuration/configuration/#duration
+DURATION_RE = re.compile(r"^(\d+(ms|s|m|h|d|w|y))+$")
+METRIC_NAME_RE = re.compile(r"^[a-zA-Z_:][a-zA-Z0-9_:]*$")
 
 
 def load_objects(paths):
@@ -87,11 +97,66 @@ def all_containers(pod_spec):
     return (pod_spec.get("initContainers") or []) + (pod_spec.get("containers") or [])
 
 
+def scraped(meta):
+    return str(((meta or {}).get("annotations") or {}).get(SCRAPE)).lower() == "true"
+
+
+def scrape_annotation_errors(template):
+    """Messages for a pod template annotated prometheus.io/scrape: "true"."""
+    annotations = (template.get("metadata") or {}).get("annotations") or {}
+    errors = []
+    ports = {p.get("containerPort") for c in all_containers(template.get("spec") or {})
+             for p in c.get("ports") or []}
+    port = annotations.get("prometheus.io/port")
+    if port is None or not str(port).isdigit() or int(port) not in ports:
+        errors.append(f"prometheus.io/port {port!r} is not a container port of the pod (ports: {sorted(ports)})")
+    path = annotations.get("prometheus.io/path", "/metrics")
+    if not str(path).startswith("/"):
+        errors.append(f"prometheus.io/path {path!r} does not start with '/'")
+    return errors
+
+
+def rule_file_errors(text):
+    """Messages for one Prometheus rule file (the structure `promtool check
+    rules` checks, without parsing PromQL; deploy/test-compose.sh runs promtool)."""
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        return [f"not YAML: {err}"]
+    if not isinstance(doc, dict) or not isinstance(doc.get("groups"), list) or not doc["groups"]:
+        return ["no `groups:` list"]
+    errors = []
+    names = set()
+    for group in doc["groups"]:
+        name = (group or {}).get("name") if isinstance(group, dict) else None
+        if not name or name in names:
+            errors.append(f"group {name!r}: missing or duplicate name")
+        names.add(name)
+        rules = (group or {}).get("rules") if isinstance(group, dict) else None
+        if not isinstance(rules, list) or not rules:
+            errors.append(f"group {name!r}: no rules")
+            continue
+        for i, rule in enumerate(rules):
+            rule = rule if isinstance(rule, dict) else {}
+            where = f"group {name!r} rule {i} ({rule.get('record') or rule.get('alert')!r})"
+            if ("record" in rule) == ("alert" in rule):
+                errors.append(f"{where}: needs exactly one of record and alert")
+            if not isinstance(rule.get("expr"), str) or not rule["expr"].strip():
+                errors.append(f"{where}: has no expr")
+            if "record" in rule and not METRIC_NAME_RE.match(str(rule["record"])):
+                errors.append(f"{where}: record is not a valid metric name")
+            if "for" in rule and ("alert" not in rule or not DURATION_RE.match(str(rule["for"]))):
+                errors.append(f"{where}: for {rule['for']!r} is not a duration of an alert")
+    return errors
+
+
 def invariant_errors(objects):
     """[(object description, message)] for every broken cross-object rule."""
     errors = []
     rendered = {(o.get("kind"), (o.get("metadata") or {}).get("name")) for o in objects}
     templates = [(o, pod_template(o)) for o in objects if pod_template(o) is not None]
+    rule_maps = [o for o in objects if o.get("kind") == "ConfigMap"
+                 and ((o.get("metadata") or {}).get("labels") or {}).get(RULES_LABEL) == "true"]
 
     def pods_selected_by(match_labels):
         return [(o, t) for o, t in templates
@@ -118,6 +183,14 @@ def invariant_errors(objects):
                     errors.append((name, f"volumeClaimTemplate {claim['metadata'].get('name')}: bad storage request {storage!r}"))
             if kind == "StatefulSet" and ("Service", spec.get("serviceName")) not in rendered:
                 errors.append((name, f"serviceName {spec.get('serviceName')!r} is not a rendered Service"))
+            if scraped(template.get("metadata")):
+                errors.extend((name, msg) for msg in scrape_annotation_errors(template))
+            # The project's rule: the learner is scraped, with its rules beside it.
+            if kind == "StatefulSet" and (obj.get("metadata") or {}).get("name") == "learner":
+                if not scraped(template.get("metadata")):
+                    errors.append((name, f"the learner's pod template lacks {SCRAPE}: \"true\""))
+                if not rule_maps:
+                    errors.append((name, f"no ConfigMap labelled {RULES_LABEL}: \"true\" is rendered with the learner"))
 
         elif kind == "Service" and spec.get("selector"):
             selected = pods_selected_by(spec["selector"])
@@ -129,6 +202,15 @@ def invariant_errors(objects):
                 target = port.get("targetPort")
                 if isinstance(target, str) and target not in port_names:
                     errors.append((name, f"targetPort {target!r} is no container port name of the selected pods"))
+            if scraped(obj.get("metadata")) and any(scraped(t.get("metadata")) for _, t in selected):
+                errors.append((name, f"{SCRAPE} on both the Service and its pods: the pods would be scraped twice"))
+
+        elif kind == "ConfigMap" and ((obj.get("metadata") or {}).get("labels") or {}).get(RULES_LABEL) == "true":
+            data = obj.get("data") or {}
+            if not data:
+                errors.append((name, "a Prometheus rules ConfigMap without data"))
+            for key, text in data.items():
+                errors.extend((name, f"rule file {key}: {msg}") for msg in rule_file_errors(text))
 
         elif kind in ("NetworkPolicy", "PodDisruptionBudget"):
             key = "podSelector" if kind == "NetworkPolicy" else "selector"
@@ -320,6 +402,27 @@ def break_config_reference(objects):
     return True
 
 
+def break_scrape_port(objects):
+    obj = _first(objects, "StatefulSet")
+    annotations = ((obj or {}).get("spec", {}).get("template", {}).get("metadata") or {}).get("annotations")
+    if not annotations or SCRAPE not in annotations:
+        return False
+    annotations["prometheus.io/port"] = "9091"
+    return True
+
+
+def break_rules(objects):
+    obj = next((o for _, o in objects if o.get("kind") == "ConfigMap"
+                and ((o.get("metadata") or {}).get("labels") or {}).get(RULES_LABEL) == "true"), None)
+    if not obj or not obj.get("data"):
+        return False
+    key = next(iter(obj["data"]))
+    doc = yaml.safe_load(obj["data"][key])
+    del doc["groups"][0]["rules"][0]["expr"]
+    obj["data"][key] = yaml.safe_dump(doc)
+    return True
+
+
 BREAKAGES = [
     ('a string where an integer belongs (containerPort: "50051")', break_port_type,
      "'50051' is not of type 'integer'"),
@@ -341,6 +444,10 @@ BREAKAGES = [
      "must run as non-root"),
     ("a volume naming a ConfigMap that is not rendered", break_config_reference,
      "ConfigMap 'bimrl-config-typo' is not rendered"),
+    ("a scrape annotation naming a port the pod does not open", break_scrape_port,
+     "prometheus.io/port '9091' is not a container port"),
+    ("a Prometheus rule without an expression", break_rules,
+     "has no expr"),
 ]
 
 

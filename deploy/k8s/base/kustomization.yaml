@@ -1,6 +1,6 @@
 # Kustomize base for BIMRL: one learner (StatefulSet with a checkpoint volume),
-# N actors (Deployment), their Services, config, auth Secret, disruption budget
-# and network policy, all in namespace `bimrl`.
+# N actors (Deployment), their Services, config, auth Secret, disruption budget,
+# network policy and Prometheus rules, all in namespace `bimrl`.
 #
 # Render:  kubectl kustomize deploy/k8s/overlays/local   (overlays are the
 # Apply:   kubectl apply -k deploy/k8s/overlays/local    usual entry point)
@@ -40,6 +40,19 @@ configMapGenerator:
   - name: bimrl-config
     files:
       - bimrl.toml
+
+  # The Prometheus recording and alert rules, from the same file the compose
+  # cluster's Prometheus loads (it lives here because kustomize reads no file
+  # outside this folder). A fixed name, without the content hash: nothing in
+  # this kustomization mounts it, a Prometheus elsewhere refers to it by name
+  # (or finds it by the label, as config-reloading sidecars do).
+  - name: bimrl-prometheus-rules
+    files:
+      - bimrl.rules.yaml=prometheus-rules.yaml
+    options:
+      disableNameSuffixHash: true
+      labels:
+        bimrl.io/prometheus-rules: "true"
 
 # The shared auth token (placeholder in auth.env: replace it). Same hashing
 # as above: a new token rolls learner and actors together.

@@ -3,6 +3,8 @@
 # `learner` (ClusterIP) is what actors dial (http://learner:50051) and what
 # scrapers read (learner:9090/metrics). A virtual IP is right here: there is
 # exactly one learner, and actors reconnect to the same name when it moves.
+# Neither Service carries prometheus.io/* annotations: the pod template does
+# (learner-statefulset.yaml), and both would mean two scrapes of one learner.
 #
 # `learner-headless` is the StatefulSet's governing Service (spec.serviceName):
 # it gives the pod the stable DNS name learner-0.learner-headless.<namespace>.

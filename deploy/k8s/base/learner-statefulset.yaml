@@ -38,9 +38,14 @@ spec:
         app.kubernetes.io/name: bimrl
         app.kubernetes.io/component: learner
       annotations:
-        # Picked up by the common Prometheus `kubernetes-pods` scrape job.
-        # A scraper must also be let through the NetworkPolicy
-        # (label its pod or namespace `bimrl.io/metrics-scraper: "true"`).
+        # Picked up by the common Prometheus `kubernetes-pods` scrape job
+        # (no ServiceMonitor or other operator CRD needed); the recording and
+        # alert rules are the ConfigMap bimrl-prometheus-rules. Only here, not
+        # also on the Service: Prometheus setups that run both the pods and
+        # the service-endpoints jobs would scrape the learner twice. A scraper
+        # must also be let through the NetworkPolicy (label its pod or
+        # namespace `bimrl.io/metrics-scraper: "true"`). check_manifests.py
+        # checks that the port is the container's metrics port.
         prometheus.io/scrape: "true"
         prometheus.io/port: "9090"
         prometheus.io/path: /metrics
