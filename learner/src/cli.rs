@@ -144,6 +144,32 @@ pub enum Command {
         #[arg(long, default_value = "docs/results.md")]
         page: PathBuf,
     },
+    /// Plays a trained agent on held-out tasks (the final evaluation's) and
+    /// writes an animated GIF of every step of their episodes: the full grid
+    /// beside the agent's 7×7 view, with episode, step and return.
+    Watch {
+        /// The run dir: its config.toml, and weights from final/ (else its
+        /// newest intact checkpoint).
+        run_dir: PathBuf,
+        /// A weights dir (weights.safetensors + model.json) to use instead.
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Index of the first held-out task.
+        #[arg(long, default_value_t = 0)]
+        task: u64,
+        /// Tasks to play, one after the other.
+        #[arg(long, default_value_t = 1)]
+        tasks: u64,
+        /// Sample actions from the policy instead of taking the argmax.
+        #[arg(long)]
+        sampled: bool,
+        /// The GIF to write (default: RUN_DIR/agent-task<TASK>.gif).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Milliseconds per step (at least 20).
+        #[arg(long, default_value_t = 120)]
+        step_ms: u16,
+    },
 }
 
 /// How long `--health-check` waits for the connection and the answer together.
@@ -279,6 +305,32 @@ pub fn run(args: Args) -> Result<()> {
             figures,
             page,
         }) => return crate::report::write_report(spec, figures.as_deref(), page),
+        Some(Command::Watch {
+            run_dir,
+            weights,
+            task,
+            tasks,
+            sampled,
+            out,
+            step_ms,
+        }) => {
+            let opts = crate::video::WatchOptions {
+                run_dir: run_dir.clone(),
+                weights: weights.clone(),
+                task: *task,
+                tasks: *tasks,
+                sampled: *sampled,
+                out: out.clone(),
+                step_ms: *step_ms,
+            };
+            let done = crate::video::watch(&opts, parse_device(&args.device)?)?;
+            for (seed, returns) in &done.tasks {
+                let r: Vec<String> = returns.iter().map(|r| format!("{r:.2}")).collect();
+                println!("task seed {seed}: returns by episode {}", r.join(" "));
+            }
+            println!("wrote {} ({} frames)", done.out.display(), done.frames);
+            return Ok(());
+        }
         None => {}
     }
     if let Some(addr) = &args.health_check {

@@ -31,6 +31,7 @@ pub mod metrics;
 pub mod optim;
 pub mod plot;
 pub mod profile;
+pub mod raster;
 pub mod recorder;
 pub mod report;
 pub mod service;
@@ -38,5 +39,6 @@ pub mod study;
 pub mod tensorboard;
 pub mod trainer;
 pub mod update;
+pub mod video;
 
 pub use cli::{init_tracing, run, Args};

@@ -1,142 +1,53 @@
-//! A learning-curve PNG without a plotting dependency: axes, grid, one line
-//! per series and a 5×7 bitmap font for labels. Enough for a person to read
-//! episode-1 vs episode-4 return against frames.
+//! Line charts as PNG: a learning curve per run, the study report's
+//! method/ablation/adaptation figures. Text is a real font (see `raster`),
+//! the legend sits outside the data, the y label runs along its axis, frames
+//! are in millions, and several seeds of one method draw a band.
 
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 
 use crate::config::TrainConfig;
+use crate::raster::{Anchor, Canvas, Face, Rgb, Style};
 use crate::trainer::CurvePoint;
 
-const W: usize = 1100;
-const H: usize = 540;
-const LEFT: usize = 70;
+const W: usize = 1200;
+const H: usize = 600;
+/// Room for the y tick labels and the vertical y-axis label.
+const LEFT: f64 = 90.0;
 /// The legend lives in the right margin, outside the data.
-const RIGHT: usize = 300;
-/// Room for the title and, below it, the y-axis label.
-const TOP: usize = 70;
-const BOTTOM: usize = 60;
+const RIGHT: f64 = 290.0;
+/// The title.
+const TOP: f64 = 60.0;
+/// The x tick labels and the x-axis label.
+const BOTTOM: f64 = 70.0;
 
-/// 5×7 glyphs, one byte per row (low 5 bits, MSB left).
-fn glyph(c: char) -> [u8; 7] {
-    match c.to_ascii_uppercase() {
-        '0' => [14, 17, 19, 21, 25, 17, 14],
-        '1' => [4, 12, 4, 4, 4, 4, 14],
-        '2' => [14, 17, 1, 2, 4, 8, 31],
-        '3' => [31, 2, 4, 2, 1, 17, 14],
-        '4' => [2, 6, 10, 18, 31, 2, 2],
-        '5' => [31, 16, 30, 1, 1, 17, 14],
-        '6' => [6, 8, 16, 30, 17, 17, 14],
-        '7' => [31, 1, 2, 4, 8, 8, 8],
-        '8' => [14, 17, 17, 14, 17, 17, 14],
-        '9' => [14, 17, 17, 15, 1, 2, 12],
-        'A' => [14, 17, 17, 31, 17, 17, 17],
-        'B' => [30, 17, 17, 30, 17, 17, 30],
-        'C' => [14, 17, 16, 16, 16, 17, 14],
-        'D' => [28, 18, 17, 17, 17, 18, 28],
-        'E' => [31, 16, 16, 30, 16, 16, 31],
-        'F' => [31, 16, 16, 30, 16, 16, 16],
-        'G' => [14, 17, 16, 23, 17, 17, 15],
-        'H' => [17, 17, 17, 31, 17, 17, 17],
-        'I' => [14, 4, 4, 4, 4, 4, 14],
-        'J' => [7, 2, 2, 2, 2, 18, 12],
-        'K' => [17, 18, 20, 24, 20, 18, 17],
-        'L' => [16, 16, 16, 16, 16, 16, 31],
-        'M' => [17, 27, 21, 21, 17, 17, 17],
-        'N' => [17, 17, 25, 21, 19, 17, 17],
-        'O' => [14, 17, 17, 17, 17, 17, 14],
-        'P' => [30, 17, 17, 30, 16, 16, 16],
-        'Q' => [14, 17, 17, 17, 21, 18, 13],
-        'R' => [30, 17, 17, 30, 20, 18, 17],
-        'S' => [15, 16, 16, 14, 1, 1, 30],
-        'T' => [31, 4, 4, 4, 4, 4, 4],
-        'U' => [17, 17, 17, 17, 17, 17, 14],
-        'V' => [17, 17, 17, 17, 17, 10, 4],
-        'W' => [17, 17, 17, 21, 21, 21, 10],
-        'X' => [17, 17, 10, 4, 10, 17, 17],
-        'Y' => [17, 17, 10, 4, 4, 4, 4],
-        'Z' => [31, 1, 2, 4, 8, 16, 31],
-        '.' => [0, 0, 0, 0, 0, 12, 12],
-        '-' => [0, 0, 0, 31, 0, 0, 0],
-        ':' => [0, 12, 12, 0, 12, 12, 0],
-        '(' => [2, 4, 8, 8, 8, 4, 2],
-        ')' => [8, 4, 2, 2, 2, 4, 8],
-        '/' => [1, 1, 2, 4, 8, 16, 16],
-        ',' => [0, 0, 0, 0, 12, 4, 8],
-        '_' => [0, 0, 0, 0, 0, 0, 31],
-        '+' => [0, 4, 4, 31, 4, 4, 0],
-        '=' => [0, 0, 31, 0, 31, 0, 0],
-        '%' => [24, 25, 2, 4, 8, 19, 3],
-        _ => [0; 7],
-    }
+const INK: Rgb = [30, 30, 30];
+const MUTED: Rgb = [90, 90, 90];
+const GRID: Rgb = [228, 228, 228];
+
+/// What the x axis counts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum XAxis {
+    /// Environment frames, from 0, ticks in millions (or thousands).
+    Frames,
+    /// Small whole numbers (episodes): a tick at each, from the first x.
+    Count,
 }
 
-struct Canvas {
-    px: Vec<u8>,
-}
-
-impl Canvas {
-    fn put(&mut self, x: i64, y: i64, rgb: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
-            let i = (y as usize * W + x as usize) * 3;
-            self.px[i..i + 3].copy_from_slice(&rgb);
-        }
-    }
-
-    /// Mixes `rgb` into the pixel with weight `alpha`.
-    fn blend(&mut self, x: i64, y: i64, rgb: [u8; 3], alpha: f64) {
-        if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
-            let i = (y as usize * W + x as usize) * 3;
-            for (k, &c) in rgb.iter().enumerate() {
-                let old = f64::from(self.px[i + k]);
-                self.px[i + k] = (old + (f64::from(c) - old) * alpha).round() as u8;
-            }
-        }
-    }
-
-    fn text(&mut self, x: i64, y: i64, s: &str, scale: i64, rgb: [u8; 3]) {
-        for (k, c) in s.chars().enumerate() {
-            let g = glyph(c);
-            for (row, bits) in g.iter().enumerate() {
-                for col in 0..5 {
-                    if bits & (1 << (4 - col)) != 0 {
-                        for dy in 0..scale {
-                            for dx in 0..scale {
-                                self.put(
-                                    x + (k as i64 * 6 + col) * scale + dx,
-                                    y + row as i64 * scale + dy,
-                                    rgb,
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-
-    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), rgb: [u8; 3], width: i64) {
-        let steps = ((x1 - x0).abs().max((y1 - y0).abs()) as usize).max(1);
-        for s in 0..=steps {
-            let t = s as f64 / steps as f64;
-            let (x, y) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
-            for d in -(width / 2)..=(width / 2) {
-                self.put(x as i64 + d, y as i64, rgb);
-                self.put(x as i64, y as i64 + d, rgb);
-            }
-        }
-    }
-}
-
-fn label(v: f64) -> String {
-    if v >= 1e5 {
-        format!("{:.1}M", v / 1e6)
-    } else if v >= 1e3 {
-        format!("{:.0}K", v / 1e3)
-    } else {
-        format!("{v:.0}")
-    }
+/// A chart's labels and axes.
+#[derive(Clone, Copy, Debug)]
+pub struct Chart<'a> {
+    /// Title, above the data.
+    pub title: &'a str,
+    /// Under the x axis.
+    pub x_label: &'a str,
+    /// Along the y axis.
+    pub y_label: &'a str,
+    /// What x counts.
+    pub x_axis: XAxis,
+    /// The x axis runs to this (default: the largest x drawn).
+    pub x_max: Option<f64>,
 }
 
 /// Series of (x, y) drawn with a colour and a legend name.
@@ -144,7 +55,7 @@ pub struct Series<'a> {
     /// Legend text.
     pub name: &'a str,
     /// Line colour.
-    pub rgb: [u8; 3],
+    pub rgb: Rgb,
     /// Points.
     pub points: Vec<(f64, f64)>,
     /// A shaded band (x, low, high) around the line (empty: none).
@@ -152,7 +63,7 @@ pub struct Series<'a> {
 }
 
 /// Distinct line colours for up to 10 series (then they repeat).
-pub const PALETTE: [[u8; 3]; 10] = [
+pub const PALETTE: [Rgb; 10] = [
     [220, 60, 40],
     [70, 110, 200],
     [40, 160, 80],
@@ -165,131 +76,135 @@ pub const PALETTE: [[u8; 3]; 10] = [
     [20, 20, 20],
 ];
 
-/// Draws `series` (y in [0, 1]) against x into a PNG at `out`; the x axis
-/// runs to `x_max` (default: the largest x drawn).
-pub fn line_chart(
-    title: &str,
-    x_label: &str,
-    y_label: &str,
-    series: &[Series],
-    x_max: Option<f64>,
-    out: &Path,
-) -> Result<()> {
-    let mut c = Canvas {
-        px: vec![255; W * H * 3],
-    };
-    let x_max = x_max.unwrap_or_else(|| {
-        series
-            .iter()
-            .flat_map(|s| s.points.iter().map(|p| p.0))
-            .fold(1.0f64, f64::max)
-    });
-    // Bands first, blended, so every line stays visible on top.
-    {
-        let (pw, ph) = ((W - LEFT - RIGHT) as f64, (H - TOP - BOTTOM) as f64);
-        for s in series {
-            for w in s.band.windows(2) {
-                let (x0, x1) = (
-                    LEFT as f64 + w[0].0 / x_max * pw,
-                    LEFT as f64 + w[1].0 / x_max * pw,
-                );
-                for px in x0 as i64..=(x1 as i64) {
-                    let t = if x1 > x0 {
-                        (px as f64 - x0) / (x1 - x0)
-                    } else {
-                        0.0
-                    };
-                    let lo = w[0].1 + (w[1].1 - w[0].1) * t;
-                    let hi = w[0].2 + (w[1].2 - w[0].2) * t;
-                    let y_hi = TOP as f64 + (1.0 - hi.clamp(0.0, 1.0)) * ph;
-                    let y_lo = TOP as f64 + (1.0 - lo.clamp(0.0, 1.0)) * ph;
-                    for py in y_hi as i64..=(y_lo as i64) {
-                        c.blend(px, py, s.rgb, 0.18);
-                    }
-                }
-            }
+/// Tick positions and labels for frames from 0 to `max`: a round step in
+/// millions (thousands below 1M) giving 4 to 8 intervals.
+fn frame_ticks(max: f64) -> Vec<(f64, String)> {
+    let max = max.max(1.0);
+    let unit = if max >= 1e6 { 1e6 } else { 1e3 };
+    let suffix = if unit == 1e6 { "M" } else { "k" };
+    let span = max / unit;
+    let step = [
+        0.1, 0.2, 0.25, 0.5, 1.0, 2.0, 2.5, 5.0, 10.0, 20.0, 25.0, 50.0, 100.0, 200.0, 250.0, 500.0,
+    ]
+    .into_iter()
+    .find(|s| span / s <= 8.0)
+    .unwrap_or(1000.0);
+    let mut ticks = Vec::new();
+    let mut k = 0u32;
+    loop {
+        let v = f64::from(k) * step;
+        if v > span + 1e-9 {
+            break;
         }
+        let text = if k == 0 {
+            "0".to_owned()
+        } else if (v - v.round()).abs() < 1e-9 {
+            format!("{v:.0}{suffix}")
+        } else if (v * 10.0 - (v * 10.0).round()).abs() < 1e-9 {
+            format!("{v:.1}{suffix}")
+        } else {
+            format!("{v:.2}{suffix}")
+        };
+        ticks.push((v * unit, text));
+        k += 1;
     }
-    let (pw, ph) = ((W - LEFT - RIGHT) as f64, (H - TOP - BOTTOM) as f64);
-    let to_px = |x: f64, y: f64| {
-        (
-            LEFT as f64 + x / x_max * pw,
-            TOP as f64 + (1.0 - y.clamp(0.0, 1.0)) * ph,
-        )
+    ticks
+}
+
+/// Draws `series` (y in [0, 1]) into a PNG at `out`.
+pub fn line_chart(chart: &Chart, series: &[Series], out: &Path) -> Result<()> {
+    let mut c = Canvas::new(W, H, [255; 3]);
+    let xs = || series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+    let x_max = chart
+        .x_max
+        .unwrap_or_else(|| xs().fold(f64::MIN, f64::max))
+        .max(1.0);
+    let x_min = match chart.x_axis {
+        XAxis::Frames => 0.0,
+        XAxis::Count => xs().fold(f64::MAX, f64::min).min(x_max - 1.0),
     };
-    for i in 0..=5 {
-        let y = i as f64 / 5.0;
-        let (_, py) = to_px(0.0, y);
-        c.line(
-            (LEFT as f64, py),
-            ((W - RIGHT) as f64, py),
-            [225, 225, 225],
-            1,
-        );
+    let (x0, x1) = (LEFT, W as f64 - RIGHT);
+    let (y0, y1) = (TOP, H as f64 - BOTTOM);
+    let px = |x: f64| x0 + (x - x_min) / (x_max - x_min) * (x1 - x0);
+    let py = |y: f64| y1 - y.clamp(0.0, 1.0) * (y1 - y0);
+
+    let ticks: Vec<(f64, String)> = match chart.x_axis {
+        XAxis::Frames => frame_ticks(x_max),
+        XAxis::Count => (x_min.round() as i64..=x_max.round() as i64)
+            .map(|k| (k as f64, k.to_string()))
+            .collect(),
+    };
+    for k in 0..=5 {
+        let y = f64::from(k) / 5.0;
+        c.line((x0, py(y)), (x1, py(y)), GRID, 1.0);
         c.text(
-            LEFT as i64 - 36,
-            py as i64 - 7,
+            x0 - 10.0,
+            py(y) + 5.0,
             &format!("{y:.1}"),
-            2,
-            [60, 60, 60],
+            Style::new(15.0, Face::Regular, MUTED),
+            Anchor::Right,
         );
-        let x = x_max * i as f64 / 5.0;
-        let (px, _) = to_px(x, 0.0);
-        c.line(
-            (px, TOP as f64),
-            (px, (H - BOTTOM) as f64),
-            [225, 225, 225],
-            1,
-        );
+    }
+    for (x, text) in &ticks {
+        c.line((px(*x), y0), (px(*x), y1), GRID, 1.0);
+        c.line((px(*x), y1), (px(*x), y1 + 5.0), INK, 1.5);
         c.text(
-            px as i64 - 14,
-            (H - BOTTOM) as i64 + 8,
-            &label(x),
-            2,
-            [60, 60, 60],
+            px(*x),
+            y1 + 24.0,
+            text,
+            Style::new(15.0, Face::Regular, MUTED),
+            Anchor::Center,
         );
     }
-    c.line(
-        (LEFT as f64, TOP as f64),
-        (LEFT as f64, (H - BOTTOM) as f64),
-        [0, 0, 0],
-        2,
+    // Bands first, so every line stays visible on top.
+    for s in series {
+        let band: Vec<(f64, f64, f64)> = s
+            .band
+            .iter()
+            .map(|&(x, lo, hi)| (px(x), py(lo), py(hi)))
+            .collect();
+        c.fill_between(&band, s.rgb, 0.16);
+    }
+    c.line((x0, y0), (x0, y1), INK, 1.5);
+    c.line((x0, y1), (x1, y1), INK, 1.5);
+    c.text(
+        x0,
+        36.0,
+        chart.title,
+        Style::new(20.0, Face::Bold, INK),
+        Anchor::Left,
     );
-    c.line(
-        (LEFT as f64, (H - BOTTOM) as f64),
-        ((W - RIGHT) as f64, (H - BOTTOM) as f64),
-        [0, 0, 0],
-        2,
+    c.text(
+        (x0 + x1) / 2.0,
+        H as f64 - 18.0,
+        chart.x_label,
+        Style::new(16.0, Face::Regular, INK),
+        Anchor::Center,
     );
-    c.text(LEFT as i64, 10, title, 2, [0, 0, 0]);
-    c.text((W / 2) as i64 - 40, (H - 22) as i64, x_label, 2, [0, 0, 0]);
-    c.text(6, TOP as i64 - 22, y_label, 2, [0, 0, 0]);
+    c.text_vertical(
+        28.0,
+        (y0 + y1) / 2.0,
+        chart.y_label,
+        Style::new(16.0, Face::Regular, INK),
+    );
     for (k, s) in series.iter().enumerate() {
-        for w in s.points.windows(2) {
-            c.line(to_px(w[0].0, w[0].1), to_px(w[1].0, w[1].1), s.rgb, 3);
+        let pts: Vec<(f64, f64)> = s.points.iter().map(|&(x, y)| (px(x), py(y))).collect();
+        c.polyline(&pts, s.rgb, 2.5);
+        if let [only] = pts.as_slice() {
+            c.line(*only, *only, s.rgb, 7.0);
         }
-        if s.points.len() == 1 {
-            let (x, y) = to_px(s.points[0].0, s.points[0].1);
-            c.line((x - 3.0, y), (x + 3.0, y), s.rgb, 5);
-        }
-        let lx = (W - RIGHT + 16) as i64;
-        let ly = TOP as i64 + 10 + k as i64 * 22;
-        c.line(
-            (lx as f64, ly as f64 + 7.0),
-            (lx as f64 + 24.0, ly as f64 + 7.0),
-            s.rgb,
-            4,
+        let lx = x1 + 24.0;
+        let ly = y0 + 14.0 + k as f64 * 26.0;
+        c.line((lx, ly - 5.0), (lx + 26.0, ly - 5.0), s.rgb, 3.5);
+        c.text(
+            lx + 36.0,
+            ly,
+            s.name,
+            Style::new(15.0, Face::Regular, INK),
+            Anchor::Left,
         );
-        c.text(lx + 32, ly, s.name, 2, [0, 0, 0]);
     }
-    let file = std::fs::File::create(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let mut w = enc.write_header()?;
-    w.write_image_data(&c.px)?;
-    w.finish()?;
-    Ok(())
+    c.save_png(out)
 }
 
 /// Episode-1 and episode-N evaluation return against frames.
@@ -306,10 +221,10 @@ pub fn learning_curve(curve: &[CurvePoint], cfg: &TrainConfig, out: &Path) -> Re
             })
             .collect()
     };
-    let last_name = format!("EPISODE {n}");
+    let last_name = format!("episode {n}");
     let series = [
         Series {
-            name: "EPISODE 1",
+            name: "episode 1",
             rgb: [70, 110, 200],
             points: pick(0),
             band: Vec::new(),
@@ -322,16 +237,85 @@ pub fn learning_curve(curve: &[CurvePoint], cfg: &TrainConfig, out: &Path) -> Re
         },
     ];
     let title = format!(
-        "{} ON {}",
+        "{} on {}",
         cfg.run.variant,
         cfg.run.env_id.trim_start_matches("MiniGrid-")
     );
-    line_chart(
-        &title,
-        "FRAMES",
-        "RETURN (HELD-OUT, GREEDY)",
-        &series,
-        Some(cfg.run.total_frames as f64),
-        out,
-    )
+    let chart = Chart {
+        title: &title,
+        x_label: "frames",
+        y_label: "held-out return (greedy)",
+        x_axis: XAxis::Frames,
+        x_max: Some(cfg.run.total_frames as f64),
+    };
+    line_chart(&chart, &series, out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_ticks_are_round_millions_or_thousands() {
+        let labels =
+            |max: f64| -> Vec<String> { frame_ticks(max).into_iter().map(|t| t.1).collect() };
+        assert_eq!(labels(5e6), ["0", "1M", "2M", "3M", "4M", "5M"]);
+        assert_eq!(labels(2.5e6), ["0", "0.5M", "1M", "1.5M", "2M", "2.5M"]);
+        assert_eq!(labels(5e5), ["0", "100k", "200k", "300k", "400k", "500k"]);
+        assert_eq!(labels(1.2e7), ["0", "2M", "4M", "6M", "8M", "10M", "12M"]);
+        for max in [1e3, 3e4, 7.7e5, 5e6, 3.3e7] {
+            let t = frame_ticks(max);
+            assert!((4..=9).contains(&t.len()), "{max}: {t:?}");
+            assert!(t.last().expect("ticks").0 <= max * (1.0 + 1e-9));
+        }
+    }
+
+    #[test]
+    fn a_chart_draws_lines_bands_and_its_legend_outside_the_data() {
+        let out = std::env::temp_dir().join(format!("bimrl-chart-{}.png", std::process::id()));
+        let series = [Series {
+            name: "bimrl (n=2)",
+            rgb: PALETTE[0],
+            points: vec![(0.0, 0.0), (2.5e6, 0.5), (5e6, 0.9)],
+            band: vec![(0.0, 0.0, 0.1), (2.5e6, 0.3, 0.7), (5e6, 0.8, 1.0)],
+        }];
+        let chart = Chart {
+            title: "MultiRoom-N4-S5-v1: episode-4 return",
+            x_label: "frames",
+            y_label: "held-out return (greedy)",
+            x_axis: XAxis::Frames,
+            x_max: Some(5e6),
+        };
+        line_chart(&chart, &series, &out).expect("chart");
+        let file = std::fs::File::open(&out).expect("png");
+        let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+            .read_info()
+            .expect("png");
+        let mut px = vec![0; reader.output_buffer_size().expect("size")];
+        let info = reader.next_frame(&mut px).expect("frame");
+        assert_eq!((info.width, info.height), (W as u32, H as u32));
+        let at = |x: usize, y: usize| {
+            let i = (y * W + x) * 3;
+            [px[i], px[i + 1], px[i + 2]]
+        };
+        // The line's midpoint is line-coloured; the band around it tinted.
+        let (mx, my) = (
+            (LEFT + (W as f64 - RIGHT)) / 2.0,
+            (H as f64 - BOTTOM) - 0.5 * (H as f64 - BOTTOM - TOP),
+        );
+        let line = at(mx as usize, my as usize);
+        assert!(line[0] > 150 && line[1] < 120, "{line:?}");
+        let band = at(mx as usize, (my - 40.0) as usize);
+        assert!(band[0] > 240 && band[1] < 240 && band[1] > 180, "{band:?}");
+        // Legend: red ink right of the plot area.
+        let legend_red = (W - RIGHT as usize + 20..W - RIGHT as usize + 55)
+            .any(|x| (60..90).any(|y| at(x, y)[0] > 150 && at(x, y)[1] < 120));
+        assert!(legend_red);
+        // The y label is vertical, left of the tick labels, clear of the title.
+        let dark = |x: usize, y: usize| at(x, y)[0] < 120;
+        let label_rows = (0..H).filter(|&y| (14..34).any(|x| dark(x, y))).count();
+        assert!(label_rows > 80, "{label_rows} rows of y label");
+        assert!(!(0..TOP as usize).any(|y| (14..34).any(|x| dark(x, y))));
+        std::fs::remove_file(&out).ok();
+    }
 }

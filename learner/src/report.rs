@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 
 use crate::eval::EvalRow;
-use crate::plot::{line_chart, Series, PALETTE};
+use crate::plot::{line_chart, Chart, Series, XAxis, PALETTE};
 use crate::recorder::FINAL_EVAL_FILE;
 use crate::study::{short_task, StudyRun, StudySpec};
 
@@ -209,6 +209,9 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
     for (task, variants) in &by_task {
         let name = short_task(task);
         let _ = writeln!(md, "## {name}\n");
+        // One colour per method in every figure of the task.
+        let colour =
+            |v: &str| PALETTE[variants.keys().position(|k| k == v).unwrap_or(0) % PALETTE.len()];
         let main: Vec<&String> = variants
             .keys()
             .filter(|v| !v.starts_with("bimrl-no-"))
@@ -238,7 +241,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                 let (points, band) = mean_curve(&runs, 3);
                 series.push(Series {
                     name: &names[i],
-                    rgb: PALETTE[i % PALETTE.len()],
+                    rgb: colour(v),
                     points,
                     band,
                 });
@@ -248,14 +251,15 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                 .flat_map(|v| variants[*v].iter().map(|r| r.run.frames))
                 .max()
                 .unwrap_or(1) as f64;
-            line_chart(
-                &format!("{name}: EPISODE-4 RETURN ({kind})"),
-                "FRAMES",
-                "HELD-OUT RETURN, GREEDY",
-                &series,
-                Some(budget),
-                &fig,
-            )?;
+            let title = format!("{name}: episode-4 return ({kind}; mean over seeds, band: 95% CI)");
+            let chart = Chart {
+                title: &title,
+                x_label: "frames",
+                y_label: "held-out return (greedy)",
+                x_axis: XAxis::Frames,
+                x_max: Some(budget),
+            };
+            line_chart(&chart, &series, &fig)?;
             let _ = writeln!(md, "![{name} {kind}]({})\n", rel(&fig));
         }
         // Adaptation: final return by episode, per method.
@@ -263,8 +267,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
         let names: Vec<String> = variants.keys().cloned().collect();
         let series: Vec<Series> = names
             .iter()
-            .enumerate()
-            .filter_map(|(i, v)| {
+            .filter_map(|v| {
                 let finals: Vec<&EvalRow> = variants[v]
                     .iter()
                     .filter_map(|r| r.final_eval.as_ref().map(|f| &f.0))
@@ -278,21 +281,22 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                     .collect();
                 Some(Series {
                     name: v,
-                    rgb: PALETTE[i % PALETTE.len()],
+                    rgb: colour(v),
                     points,
                     band: Vec::new(),
                 })
             })
             .collect();
         if !series.is_empty() {
-            line_chart(
-                &format!("{name}: FINAL RETURN BY EPISODE"),
-                "EPISODE",
-                "HELD-OUT RETURN, GREEDY",
-                &series,
-                None,
-                &fig,
-            )?;
+            let title = format!("{name}: final return by episode of a task");
+            let chart = Chart {
+                title: &title,
+                x_label: "episode",
+                y_label: "held-out return (greedy)",
+                x_axis: XAxis::Count,
+                x_max: None,
+            };
+            line_chart(&chart, &series, &fig)?;
             let _ = writeln!(md, "![{name} adaptation]({})\n", rel(&fig));
         }
         let _ = writeln!(
