@@ -30,8 +30,8 @@ pub use reconnect::{new_incarnation, run_with_reconnect, Backoff, Session, Sessi
 
 /// HTTP/2 PING interval, also while no RPC is open: a learner that vanished
 /// without closing its sockets (node lost, partition) is noticed within
-/// interval + timeout instead of never, and the actor reconnects.
-pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(20);
+/// interval + timeout (20 s) instead of never, and the actor reconnects.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 /// A PING not answered within this drops the connection.
 pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(10);
 /// Dialling gives up after this (the reconnect loop then backs off).

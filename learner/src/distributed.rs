@@ -35,6 +35,7 @@ use tokio::sync::{mpsc, watch};
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
+use crate::ledger::{TaskLedger, TaskOrigin};
 use crate::metrics::{serve_metrics, Metrics};
 use crate::recorder::{CheckpointPolicy, RunRecorder};
 use crate::service::{serve, Channels, PolicySnapshot, ServiceConfig, Submitted, TlsIdentity};
@@ -421,11 +422,7 @@ impl Trainer {
     }
 
     /// Fills `tasks` up to `n` from the queue; false when a stop came first.
-    fn collect(
-        &mut self,
-        n: usize,
-        tasks: &mut Vec<common::rollout::TaskTrajectory>,
-    ) -> Result<bool> {
+    fn collect(&mut self, n: usize, tasks: &mut Vec<Submitted>) -> Result<bool> {
         while tasks.len() < n {
             if self.stopping() {
                 return Ok(false);
@@ -435,7 +432,7 @@ impl Trainer {
                 .handle
                 .block_on(async { tokio::time::timeout(RECV_POLL, rx.recv()).await })
             {
-                Ok(Some(submitted)) => tasks.push(submitted.trajectory),
+                Ok(Some(submitted)) => tasks.push(submitted),
                 // A stop closes the service, and with it the queue, maybe
                 // before this loop saw the flag: that is a normal shutdown.
                 Ok(None) if self.stopping() => return Ok(false),
@@ -470,15 +467,25 @@ impl Trainer {
         let start = Instant::now();
         let frames_at_start = learner.frames;
         let mut times = SectionTimes::default();
+        let mut ledger = match recorder {
+            Some(_) => Some(TaskLedger::open(&self.run_dir, learner.updates)?),
+            None => None,
+        };
+        let mut submitted = Vec::with_capacity(cfg.sampler.tasks_per_update);
         let mut tasks = Vec::with_capacity(cfg.sampler.tasks_per_update);
         while learner.frames < cfg.run.total_frames {
-            tasks.clear();
+            submitted.clear();
             let started = Instant::now();
-            let complete = self.collect(cfg.sampler.tasks_per_update, &mut tasks)?;
+            let complete = self.collect(cfg.sampler.tasks_per_update, &mut submitted)?;
             times.receive += started.elapsed().as_secs_f64();
             if !complete {
                 break;
             }
+            // The trajectories move into the update's batch; the ledger
+            // keeps where they came from.
+            let origins: Vec<TaskOrigin> = submitted.iter().map(TaskOrigin::of).collect();
+            tasks.clear();
+            tasks.extend(submitted.drain(..).map(|s| s.trajectory));
             let frames: u64 = tasks.iter().map(|t| t.len() as u64).sum();
             let Some(rec) = recorder.as_mut() else {
                 learner.frames += frames;
@@ -534,6 +541,11 @@ impl Trainer {
             }
             for (name, value) in diagnostic_values(&stats) {
                 m.set_diagnostic(name, value);
+            }
+            // The update's tasks, before its checkpoint (a resume drops the
+            // rows of updates the checkpoint does not hold).
+            if let Some(ledger) = ledger.as_mut() {
+                ledger.append(learner.updates, &origins)?;
             }
             // Evaluation, the CSV row and the periodic checkpoint.
             let started = Instant::now();

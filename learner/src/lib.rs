@@ -26,6 +26,7 @@ pub mod config;
 pub mod distributed;
 pub mod eval;
 pub mod exploration;
+pub mod ledger;
 pub mod losses;
 pub mod metrics;
 pub mod optim;

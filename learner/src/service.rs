@@ -45,9 +45,11 @@ use crate::metrics::Metrics;
 
 /// HTTP/2 PING interval on idle connections. Without it a learner never
 /// notices an actor whose host vanished (no FIN, no RST), and its stream and
-/// queue slots stay reserved forever; 20 s is well above what any proxy in
-/// between would call abusive and well below typical NAT idle timeouts.
-pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(20);
+/// queue slots stay reserved forever. With the timeout below, a peer cut off
+/// without a word is noticed within 20 s (measured by
+/// `tests/drills/netns-partition.sh`); 10 s is well below typical NAT idle
+/// timeouts, and tonic servers (ours) do not enforce gRPC-core's ping policy.
+pub const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(10);
 /// A PING not answered within this closes the connection.
 pub const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(10);
 /// TCP-level keepalive, a second line of defence under HTTP/2 PINGs.
@@ -176,6 +178,8 @@ pub struct Submitted {
     pub actor_id: String,
     /// That actor's incarnation.
     pub incarnation: u64,
+    /// The message's sequence number in that incarnation's stream.
+    pub sequence: u64,
     /// The task; it passed `validate(latent_dim, horizon)`, has the run's
     /// env id and episode count, and a version within the lag window.
     pub trajectory: TaskTrajectory,
@@ -716,6 +720,7 @@ impl TrajectoryStream {
                 slot.send(Submitted {
                     actor_id: msg.actor_id,
                     incarnation: msg.incarnation,
+                    sequence,
                     trajectory: *trajectory,
                 });
                 metrics.inc_accepted();

@@ -1,0 +1,258 @@
+#!/usr/bin/env bash
+# Drill (issue 14.1): soak with churn. A learner and 3 actors on loopback for
+# MINUTES; every ~45 s one actor is SIGKILLed and started again, every ~5 min
+# (once in a short run) one is SIGSTOPped for 60 s, and the learner is
+# SIGTERMed and resumed once (at 40% of the run). Every 10 s the learner's RSS
+# and open file descriptors are sampled with its metrics.
+#
+# Pass:
+#   - RSS growth after warm-up < 5% (in the resumed learner: the median of the
+#     samples in the last 15% of the run against the median of the 15% after
+#     its warm-up, the first quarter of its life);
+#   - descriptors flat (the last 15%'s maximum at most 3 above the maximum of
+#     the window after warm-up: one in-flight reconnect per actor);
+#   - no panic in any log; policy versions never go down (also across the
+#     restart);
+#   - frame accounting exact: with the actors stopped and the learner idle,
+#     bimrl_frames_total equals the sum of the task lengths in the run's
+#     tasks.csv (one row per trained task) and metrics.csv's last frames, and
+#     no (actor, incarnation, sequence) is in tasks.csv twice.
+# Prints a summary table and writes the 10 s series as CSV.
+#
+# Usage: tests/drills/soak.sh [--minutes N] [--csv FILE] [--variant V]
+#   (default 30 minutes, BIMRL on MiniGrid-Empty-5x5-v0 with small updates;
+#   the test command runs --minutes 3).
+set -euo pipefail
+here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+source "$here/../../scripts/env.sh"
+cd "$BIMRL_ROOT"
+
+minutes=30
+csv=""
+variant=bimrl
+while (($#)); do
+    case $1 in
+        --minutes) minutes=${2:?--minutes needs a value}; shift ;;
+        --csv) csv=${2:?--csv needs a file}; shift ;;
+        --variant) variant=${2:?--variant needs a name}; shift ;;
+        -h|--help) sed -n '2,/^set -euo/p' "$0" | sed '$d; s/^# \{0,1\}//'; exit 0 ;;
+        *) echo "unknown argument $1 (see --help)" >&2; exit 2 ;;
+    esac
+    shift
+done
+if ! [[ $minutes =~ ^[0-9]+$ ]] || ((minutes < 2)); then
+    echo "--minutes must be a whole number >= 2" >&2
+    exit 2
+fi
+total=$((minutes * 60))
+started=$(date +%s)
+say() { printf '[soak %4ds] %s\n' "$(($(date +%s) - started))" "$*"; }
+fail() { say "FAIL: $*" >&2; exit 1; }
+for tool in curl python3; do command -v "$tool" >/dev/null || fail "$tool is missing"; done
+if [[ ! -x $CARGO_TARGET_DIR/release/learner || ! -x $CARGO_TARGET_DIR/release/actor ]]; then
+    cargo build --release --quiet -p learner -p actor
+fi
+bin=$CARGO_TARGET_DIR/release
+
+work=$(mktemp -d /tmp/bimrl-soak.XXXXXX)
+declare -A actor_pid=()
+learner_pid=""
+cleanup() {
+    for p in "${actor_pid[@]}" $learner_pid; do
+        kill -CONT "$p" 2>/dev/null || true
+        kill -KILL "$p" 2>/dev/null || true
+    done
+    wait 2>/dev/null || true
+    if [[ ${KEEP:-0} == 1 ]]; then say "kept $work"; else rm -rf "$work"; fi
+}
+trap cleanup EXIT INT TERM
+
+cat >"$work/config.toml" <<EOF
+[run]
+variant = "$variant"
+env_id = "MiniGrid-Empty-5x5-v0"
+total_frames = 1_000_000_000
+[sampler]
+num_envs = 4
+tasks_per_update = 8
+[ppo]
+epochs = 1
+minibatches = 1
+[eval]
+every_updates = 1_000_000
+tasks = 1
+EOF
+free_port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
+port=$(free_port)
+mport=$(free_port)
+run=$work/run
+start_learner() {  # start_learner [--resume]
+    "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
+        --run-dir "$run" --checkpoint-every 20 "$@" >>"$work/learner.log" 2>&1 &
+    learner_pid=$!
+}
+metrics() { curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null || true; }
+metric() { metrics | awk -v m="$1" '$1 == m && !seen { printf "%d\n", $2; seen = 1 }'; }
+wait_until() {  # wait_until SECONDS WHAT COMMAND...
+    local limit=$1 what=$2 t0
+    shift 2
+    t0=$(date +%s)
+    until "$@"; do
+        (($(date +%s) - t0 < limit)) || fail "$what: not within ${limit}s"
+        sleep 0.5
+    done
+}
+start_actor() {  # start_actor K
+    "$bin/actor" --learner-addr "http://127.0.0.1:$port" --num-envs 4 \
+        --actor-id "soak-$1" >>"$work/actor-$1.log" 2>&1 &
+    actor_pid[$1]=$!
+}
+
+start_learner
+metrics_up() { [[ -n $(metric bimrl_frames_total) ]]; }
+wait_until 60 "learner metrics" metrics_up
+for k in 1 2 3; do start_actor "$k"; done
+three() { [[ $(metric bimrl_actors_connected) == 3 ]]; }
+wait_until 90 "3 actors connected" three
+say "learner pid $learner_pid, 3 actors, ${minutes} min; work dir $work"
+
+series=${csv:-$work/series.csv}
+echo "t_s,learner_pid,rss_kb,fds,frames_total,policy_version,actors_connected" >"$series"
+restart_at=$((total * 2 / 5))
+restarted_at=""
+kills=0
+stops=0
+next_kill=45
+next_sample=0
+next_stop=60
+stopped_actor=""
+stop_until=0
+last_version=0
+restart_version=0
+t0=$(date +%s)
+while true; do
+    now=$(($(date +%s) - t0))
+    ((now >= total)) && break
+    # Sample (every 10 s).
+    if ((now >= next_sample)); then
+        next_sample=$((now + 10))
+        rss=$(awk '/^VmRSS/ { print $2 }' "/proc/$learner_pid/status" 2>/dev/null || echo "")
+        fds=$(find "/proc/$learner_pid/fd" -mindepth 1 -maxdepth 1 2>/dev/null | wc -l)
+        m=$(metrics)
+        get() { awk -v m="$1" '$1 == m && !seen { printf "%d", $2; seen = 1 }' <<<"$m"; }
+        v=$(get bimrl_policy_version)
+        echo "$now,$learner_pid,$rss,$fds,$(get bimrl_frames_total),$v,$(get bimrl_actors_connected)" >>"$series"
+        if [[ -n $v ]]; then
+            ((v >= last_version)) || fail "policy version went down: $last_version -> $v"
+            last_version=$v
+        fi
+    fi
+    # An actor SIGKILLed and restarted every ~45 s (not the stopped one).
+    if ((now >= next_kill)); then
+        k=$((kills % 3 + 1))
+        [[ $k == "$stopped_actor" ]] && k=$(((k % 3) + 1))
+        kill -KILL "${actor_pid[$k]}" 2>/dev/null || true
+        wait "${actor_pid[$k]}" 2>/dev/null || true
+        start_actor "$k"
+        kills=$((kills + 1))
+        next_kill=$((now + 45))
+    fi
+    # One actor SIGSTOPped for 60 s every ~5 min.
+    if [[ -z $stopped_actor ]] && ((now >= next_stop && now + 60 < total)); then
+        stopped_actor=$(((stops % 3) + 1))
+        kill -STOP "${actor_pid[$stopped_actor]}"
+        stop_until=$((now + 60))
+        stops=$((stops + 1))
+        next_stop=$((now + 300))
+        say "actor $stopped_actor stopped for 60 s"
+    fi
+    if [[ -n $stopped_actor ]] && ((now >= stop_until)); then
+        kill -CONT "${actor_pid[$stopped_actor]}" 2>/dev/null || true
+        stopped_actor=""
+    fi
+    # The learner SIGTERMed (final checkpoint) and resumed, once.
+    if [[ -z $restarted_at ]] && ((now >= restart_at)); then
+        restart_version=$(metric bimrl_policy_version)
+        say "SIGTERM to the learner at version ${restart_version:-?}"
+        kill -TERM "$learner_pid"
+        wait "$learner_pid" || fail "the learner exited $? after SIGTERM"
+        grep -q "checkpoint written" "$work/learner.log" || fail "no checkpoint written at SIGTERM"
+        start_learner --resume
+        wait_until 90 "resumed learner metrics" metrics_up
+        v=$(metric bimrl_policy_version)
+        ((v >= restart_version)) || fail "resumed at version $v < $restart_version"
+        restarted_at=$(($(date +%s) - t0))
+        say "resumed at version $v (pid $learner_pid) after $((restarted_at - now)) s"
+    fi
+    sleep 1
+done
+if [[ -n $stopped_actor ]]; then kill -CONT "${actor_pid[$stopped_actor]}" 2>/dev/null || true; fi
+
+# Frame accounting with no task in flight: actors stopped, learner idle.
+for k in 1 2 3; do kill -TERM "${actor_pid[$k]}" 2>/dev/null || true; done
+for k in 1 2 3; do wait "${actor_pid[$k]}" 2>/dev/null || true; done
+actor_pid=()
+prev=-1
+for _ in $(seq 1 30); do
+    f=$(metric bimrl_frames_total)
+    [[ $f == "$prev" ]] && break
+    prev=$f
+    sleep 2
+done
+# One scrape for both, so they describe the same update (one may be under
+# way: the rows of later updates are left out of the comparison).
+final_scrape=$(metrics)
+frames_total=$(awk '$1 == "bimrl_frames_total" { printf "%d", $2; exit }' <<<"$final_scrape")
+updates_total=$(awk '$1 == "bimrl_policy_version" { printf "%d", $2; exit }' <<<"$final_scrape")
+kill -TERM "$learner_pid"
+wait "$learner_pid" || fail "the learner exited $? at the end"
+learner_pid=""
+grep -l "panicked" "$work"/*.log && fail "a panic in the logs above"
+
+set +e
+python3 - "$series" "$run/tasks.csv" "$run/metrics.csv" "$frames_total" "$restarted_at" "$total" \
+    "$kills" "$stops" "$updates_total" <<'PY'
+import csv, statistics, sys
+series, ledger, metrics, frames_total, restarted, total, kills, stops, version = sys.argv[1:]
+frames_total, restarted, total = int(frames_total), int(restarted), int(total)
+rows = [r for r in csv.DictReader(open(series)) if r["rss_kb"]]
+after = [r for r in rows if int(r["t_s"]) >= restarted]
+life = total - restarted
+warm = restarted + life // 4
+win = max(0.15 * total, 20)
+base = [r for r in after if warm <= int(r["t_s"]) < warm + win]
+last = [r for r in after if int(r["t_s"]) >= total - win]
+if not base or not last:
+    sys.exit(f"too few samples: {len(base)} after warm-up, {len(last)} at the end")
+rss0 = statistics.median(int(r["rss_kb"]) for r in base)
+rss1 = statistics.median(int(r["rss_kb"]) for r in last)
+fd0 = max(int(r["fds"]) for r in base)
+fd1 = max(int(r["fds"]) for r in last)
+growth = rss1 / rss0 - 1
+all_tasks = list(csv.DictReader(open(ledger)))
+keys = [(t["actor_id"], t["incarnation"], t["sequence"]) for t in all_tasks]
+dupes = len(keys) - len(set(keys))
+# The scrape saw `version` updates (policy version = updates done).
+tasks = [t for t in all_tasks if int(t["updates"]) <= int(version)]
+ledger_frames = sum(int(t["frames"]) for t in tasks)
+m = [r for r in csv.DictReader(open(metrics)) if int(r["updates"]) == int(version)]
+csv_frames = int(m[-1]["frames"]) if m else -1
+checks = [
+    ("RSS growth after warm-up", f"{rss0/1024:.0f} -> {rss1/1024:.0f} MiB ({growth*100:+.1f}%)", "< +5%", growth < 0.05),
+    ("open descriptors", f"max {fd0} -> max {fd1}", "<= +3", fd1 <= fd0 + 3),
+    ("frames: metric vs tasks.csv", f"{frames_total} vs {ledger_frames} ({len(tasks)} tasks)", "equal", frames_total == ledger_frames),
+    (f"frames: metrics.csv at update {version}", f"{csv_frames}", "equal", csv_frames == frames_total),
+    ("tasks trained twice", f"{dupes}", "0", dupes == 0),
+]
+print()
+print(f"soak: {total // 60} min, {kills} actor kills, {stops} actor stops of 60 s, 1 learner restart; final version {version}")
+print(f"{'check':<38} {'measured':<44} {'pass if':<8} result")
+for name, got, want, ok in checks:
+    print(f"{name:<38} {got:<44} {want:<8} {'ok' if ok else 'FAIL'}")
+sys.exit(0 if all(c[3] for c in checks) else 1)
+PY
+status=$?
+set -e
+[[ -n $csv ]] && say "series in $csv"
+((status == 0)) || fail "a check failed (table above)"
+say "PASS"
