@@ -106,7 +106,8 @@ services:
     depends_on:
       learner:
         condition: service_healthy
-    # The actor finishes its round on SIGTERM; 30 s is plenty.
+    # On SIGTERM the actor drops the round in play (within one step) and
+    # closes its streams; 30 s is plenty.
     stop_grace_period: 30s
     restart: unless-stopped
     read_only: true

@@ -5,7 +5,7 @@
 # the Python reference on seeds that the committed fixtures never used (it
 # never skips: if it cannot run, this command fails), the pytest suite of the
 # engine's Python package (built and installed by setup.sh), the short
-# versions of the reliability drills (tests/drills: soak, partition), the offline
+# versions of the reliability drills (tests/drills: soak, partition, storm), the offline
 # Kubernetes manifest validation, and the docker-compose cluster test when a
 # Docker engine is available.
 set -euo pipefail
@@ -43,10 +43,11 @@ if ldd "$native" | grep -E 'libtorch|libc10'; then
     exit 1
 fi
 "$BIMRL_PY_VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
-echo "[test] reliability drills (tests/drills): a soak with actor churn and a learner restart (3 min), a bad network and a partition in a network namespace"
+echo "[test] reliability drills (tests/drills): a soak with actor churn and a learner restart (3 min), a bad network and a partition in a network namespace, actor and connection storms"
 cargo build --release --quiet -p learner -p actor
 bash tests/drills/soak.sh --minutes 3
 bash tests/drills/netns-partition.sh --quick
+bash tests/drills/storm.sh --quick
 echo "[test] Kubernetes manifests: render both overlays and validate against the API schemas"
 bash deploy/k8s/validate.sh
 echo "[test] docker-compose cluster (skipped without a Docker engine)"

@@ -153,6 +153,9 @@ struct Shared {
     frames_sent: AtomicU64,
     /// Set once the loop noticed the stop and returned.
     done: AtomicBool,
+    /// Set with the stop: ends a round in play within one step, so that no
+    /// thread is inside libtorch when the process exits.
+    cancel: Arc<AtomicBool>,
 }
 
 /// Plays rounds on one session until the stop flag or an error.
@@ -197,9 +200,16 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         // the previous round's tasks, so sending (and waiting for credits)
         // costs the round nothing.
         let num_envs = ctx.num_envs;
+        let cancel = ctx.cancel.clone();
         let round = tokio::task::spawn_blocking(move || {
             let mut tasks = Vec::with_capacity(num_envs);
-            let played = sampler.run_round(&agent.model, version, num_envs, |t| tasks.push(t));
+            let played = sampler.run_round_until(
+                &agent.model,
+                version,
+                num_envs,
+                |t| tasks.push(t),
+                &cancel,
+            );
             (sampler, agent, tasks, played)
         });
         let sent = send_all(
@@ -305,6 +315,7 @@ pub fn run(args: Args) -> Result<()> {
         stop: stop_rx.clone(),
         frames_sent: AtomicU64::new(0),
         done: AtomicBool::new(false),
+        cancel: Arc::new(AtomicBool::new(false)),
     });
     tracing::info!(%actor_id, seed_slot = slot, learner = %args.learner_addr, "actor starting");
     let res = runtime.block_on(async {
@@ -357,7 +368,8 @@ async fn handle_signals(stop: watch::Sender<bool>, ctx: Arc<Shared>) {
     }
     #[cfg(not(unix))]
     let _ = tokio::signal::ctrl_c().await;
-    tracing::info!("signal received: stopping after the current round");
+    tracing::info!("signal received: stopping (the round in play is dropped)");
+    ctx.cancel.store(true, Ordering::Relaxed);
     let _ = stop.send(true);
     tokio::time::sleep(STOP_GRACE).await;
     if !ctx.done.load(Ordering::Relaxed) {

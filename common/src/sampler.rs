@@ -7,6 +7,8 @@
 //! starts a task it cannot finish with the weights it started with, so every
 //! trajectory is acted by one policy version from start to end.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use tch::{Device, Kind, Tensor};
 
 use crate::model::{ActError, Model, RecurrentState, SequenceInputs, OBS_DIM};
@@ -187,7 +189,22 @@ impl Sampler {
         model: &Model,
         version: PolicyVersion,
         n_tasks: usize,
+        on_task: impl FnMut(TaskTrajectory),
+    ) -> Result<usize, SampleError> {
+        self.run_round_until(model, version, n_tasks, on_task, &AtomicBool::new(false))
+    }
+
+    /// [`Sampler::run_round`] that also ends, within one step, once `cancel`
+    /// is set: the unfinished tasks are dropped (a process shutting down
+    /// must not leave a thread inside libtorch while its globals are torn
+    /// down).
+    pub fn run_round_until(
+        &mut self,
+        model: &Model,
+        version: PolicyVersion,
+        n_tasks: usize,
         mut on_task: impl FnMut(TaskTrajectory),
+        cancel: &AtomicBool,
     ) -> Result<usize, SampleError> {
         let n = self.num_envs();
         let mut started = 0;
@@ -209,6 +226,10 @@ impl Sampler {
         // The weights stay fixed for the round: derive the fused ones once.
         let prepared = tch::no_grad(|| model.prepare(n as i64, self.device));
         while finished < n_tasks {
+            if cancel.load(Ordering::Relaxed) {
+                self.abandon();
+                break;
+            }
             for (slot, rec) in self.recordings.iter().enumerate() {
                 let obs = &agent_view(&self.tasks[slot], rec.as_ref()).image;
                 for (dst, &src) in images[slot * IMAGE_LEN..(slot + 1) * IMAGE_LEN]

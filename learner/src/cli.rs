@@ -93,6 +93,16 @@ pub struct Args {
     #[arg(long, default_value_t = DEFAULT_INITIAL_CREDITS,
           value_parser = clap::value_parser!(u32).range(1..))]
     pub actor_credits: u32,
+    /// Actors registered at once; one more is refused with
+    /// RESOURCE_EXHAUSTED and retries with backoff.
+    #[arg(long, default_value_t = crate::service::DEFAULT_MAX_ACTORS,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    pub max_actors: usize,
+    /// TCP connections open at once; past it new ones are closed on accept
+    /// (a connection that sends nothing for 10 s is closed too).
+    #[arg(long, default_value_t = crate::service::DEFAULT_MAX_CONNECTIONS,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    pub max_connections: usize,
     /// Benchmarking: accept trajectories and drop them without training, so
     /// the actors are the bottleneck.
     #[arg(long, hide = true)]
@@ -413,6 +423,8 @@ pub fn run(args: Args) -> Result<()> {
         discard: args.discard,
         queue_capacity: args.queue_capacity,
         actor_credits: args.actor_credits,
+        max_actors: args.max_actors,
+        max_connections: args.max_connections,
     };
     tracing::info!(
         variant = %cfg.run.variant,

@@ -76,6 +76,10 @@ pub struct DistributedOptions {
     pub queue_capacity: usize,
     /// Credits (queue slots) one actor stream may hold.
     pub actor_credits: u32,
+    /// Actors registered at once (more are refused and retry).
+    pub max_actors: usize,
+    /// TCP connections open at once.
+    pub max_connections: usize,
 }
 
 /// What the trainer thread reports once its learner exists.
@@ -289,6 +293,8 @@ pub fn run_distributed(
         auth_token: opts.auth_token.clone(),
         max_message_bytes: common::wire::DEFAULT_MAX_MESSAGE_BYTES,
         initial_credits: opts.actor_credits,
+        max_actors: opts.max_actors,
+        max_connections: opts.max_connections,
     };
     let run_dir = run_dir.to_owned();
     let served = runtime.block_on(async move {

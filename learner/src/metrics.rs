@@ -19,6 +19,8 @@
 //! | `bimrl_trajectories_stale_total` | counter | trajectories outside the policy-lag window |
 //! | `bimrl_actors_connected` | gauge | actor incarnations registered by a handshake and not yet gone |
 //! | `bimrl_handshakes_total` | counter | handshakes answered |
+//! | `bimrl_actors_refused_total` | counter | handshakes refused because `--max-actors` actors were registered |
+//! | `bimrl_connections_refused_total` | counter | TCP connections closed on accept because `--max-connections` were open |
 //! | `bimrl_weight_fetches_total` | counter | `GetWeights` calls served |
 //! | `bimrl_updates_skipped_total{reason}` | counter | optimiser steps skipped for a non-finite `loss` or `gradient` |
 //! | `bimrl_checkpoint_failures_total` | counter | periodic checkpoints that could not be written (training went on; older checkpoints stay) |
@@ -70,6 +72,8 @@ pub struct Metrics {
     stale_total: AtomicU64,
     actors_connected: AtomicU64,
     handshakes_total: AtomicU64,
+    actors_refused_total: AtomicU64,
+    connections_refused_total: AtomicU64,
     weight_fetches_total: AtomicU64,
     updates_skipped: Mutex<BTreeMap<&'static str, u64>>,
     checkpoint_failures: AtomicU64,
@@ -205,6 +209,19 @@ impl Metrics {
     /// Counts one handshake answered.
     pub fn inc_handshakes(&self) {
         self.handshakes_total.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Counts one handshake refused for the actor limit.
+    pub fn inc_actors_refused(&self) {
+        self.actors_refused_total.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Counts one connection closed on accept for the connection limit;
+    /// returns the count so far.
+    pub fn inc_connections_refused(&self) -> u64 {
+        self.connections_refused_total
+            .fetch_add(1, Ordering::Relaxed)
+            + 1
     }
 
     /// Counts one weight download served.
@@ -350,6 +367,18 @@ impl Metrics {
             "bimrl_handshakes_total",
             "Handshakes answered.",
             load(&self.handshakes_total),
+        );
+        counter(
+            &mut out,
+            "bimrl_actors_refused_total",
+            "Handshakes refused: the actor limit was reached.",
+            load(&self.actors_refused_total),
+        );
+        counter(
+            &mut out,
+            "bimrl_connections_refused_total",
+            "Connections closed on accept: the connection limit was reached.",
+            load(&self.connections_refused_total),
         );
         counter(
             &mut out,

@@ -35,7 +35,7 @@ use common::wire::{self, pb, RunInfo, TrajectoryShape, WeightsChunks, MAX_CHUNK_
 use pb::actor_learner_server::{ActorLearner, ActorLearnerServer};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, oneshot, watch};
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Response, Status, Streaming};
@@ -106,7 +106,25 @@ pub struct ServiceConfig {
     /// Credits a fresh trajectory stream asks slots for, e.g.
     /// [`DEFAULT_INITIAL_CREDITS`].
     pub initial_credits: u32,
+    /// Actors (ids) registered at once; a handshake from one more is refused
+    /// with RESOURCE_EXHAUSTED (the actor backs off and tries again), e.g.
+    /// [`DEFAULT_MAX_ACTORS`].
+    pub max_actors: usize,
+    /// TCP connections open at once; past it new ones are closed at once,
+    /// e.g. [`DEFAULT_MAX_CONNECTIONS`]. Connections that send nothing for
+    /// [`FIRST_BYTE_TIMEOUT`] after they open are closed too.
+    pub max_connections: usize,
 }
+
+/// Default of [`ServiceConfig::max_actors`].
+pub const DEFAULT_MAX_ACTORS: usize = 256;
+/// Default of [`ServiceConfig::max_connections`]: room for every actor's
+/// connection several times over, far below the descriptor limits of hosts
+/// and containers (here 20,000).
+pub const DEFAULT_MAX_CONNECTIONS: usize = 2048;
+/// A connection that has sent no byte by then is closed (idle or slowloris
+/// connections cannot hold descriptors and tasks for long).
+pub const FIRST_BYTE_TIMEOUT: Duration = Duration::from_secs(10);
 
 impl ServiceConfig {
     fn validate(&self) -> Result<(), ServeError> {
@@ -118,6 +136,12 @@ impl ServiceConfig {
             return fail(format!(
                 "episodes_per_task ({}) and horizon ({}) must be positive",
                 self.episodes_per_task, self.horizon
+            ));
+        }
+        if self.max_actors == 0 || self.max_connections == 0 {
+            return fail(format!(
+                "max_actors ({}) and max_connections ({}) must be at least 1",
+                self.max_actors, self.max_connections
             ));
         }
         if self.initial_credits == 0 {
@@ -274,6 +298,8 @@ pub async fn serve(
 ) -> Result<(), ServeError> {
     cfg.validate()?;
     let max_message_bytes = cfg.max_message_bytes;
+    let max_connections = cfg.max_connections;
+    let metrics_for_conn = metrics.clone();
     let auth = AuthInterceptor(BearerAuth::new(cfg.auth_token.as_deref()));
     let (stop_tx, stop_rx) = watch::channel(false);
     let service = LearnerService {
@@ -297,8 +323,6 @@ pub async fn serve(
     let mut builder = Server::builder()
         .http2_keepalive_interval(Some(KEEPALIVE_INTERVAL))
         .http2_keepalive_timeout(Some(KEEPALIVE_TIMEOUT))
-        .tcp_keepalive(Some(TCP_KEEPALIVE))
-        .tcp_nodelay(true)
         // Multi-MB weight downloads across nodes would crawl with the
         // default 64 KiB windows; BDP-based windows grow as needed.
         .http2_adaptive_window(Some(true));
@@ -330,7 +354,16 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(grpc)
         .add_service(reflection)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal);
+        .serve_with_incoming_shutdown(
+            conn::limited(
+                listener,
+                max_connections,
+                FIRST_BYTE_TIMEOUT,
+                TCP_KEEPALIVE,
+                metrics_for_conn,
+            ),
+            signal,
+        );
     let grace = async {
         match fired_rx.await {
             Ok(()) => tokio::time::sleep(SHUTDOWN_GRACE).await,
@@ -363,6 +396,8 @@ enum ServiceError {
     MixedIdentity { bound: String, got: String },
     #[error("trajectory sent without a credit")]
     NoCredit,
+    #[error("the learner serves at most {max} actors (--max-actors) and has {max} connected; try again later")]
+    TooManyActors { max: usize },
     #[error("policy version {asked} is not held; the newest is {latest}")]
     WeightsGone { asked: u64, latest: u64 },
     #[error("the trainer stopped taking trajectories")]
@@ -383,7 +418,7 @@ fn status(err: ServiceError) -> Status {
         ServiceError::NotRegistered { .. } | ServiceError::Superseded { .. } => {
             Code::FailedPrecondition
         }
-        ServiceError::NoCredit => Code::ResourceExhausted,
+        ServiceError::NoCredit | ServiceError::TooManyActors { .. } => Code::ResourceExhausted,
         ServiceError::WeightsGone { .. } => Code::NotFound,
         ServiceError::TrainerGone => Code::Unavailable,
         // Passed through below with tonic's own code.
@@ -437,11 +472,22 @@ impl ActorRegistry {
         self.metrics.set_actors_connected(actors.len() as u64);
     }
 
-    fn handshake(&self, actor_id: &str, incarnation: u64) {
+    /// Registers (or refreshes) `actor_id`'s `incarnation`; a new id past
+    /// `max_actors` registered ones is refused.
+    fn handshake(
+        &self,
+        actor_id: &str,
+        incarnation: u64,
+        max_actors: usize,
+    ) -> Result<(), ServiceError> {
         let mut actors = self.lock();
         // Handshakes that never opened a stream (the actor died in between)
         // would otherwise count as connected forever.
         actors.retain(|_, e| e.streams > 0 || e.handshaken_at.elapsed() < HANDSHAKE_GRACE);
+        if !actors.contains_key(actor_id) && actors.len() >= max_actors {
+            self.metrics.inc_actors_refused();
+            return Err(ServiceError::TooManyActors { max: max_actors });
+        }
         match actors.get_mut(actor_id) {
             Some(entry) if entry.incarnation == incarnation => {
                 entry.handshaken_at = Instant::now();
@@ -466,6 +512,7 @@ impl ActorRegistry {
             }
         }
         self.publish(&actors);
+        Ok(())
     }
 
     /// Registers a stream of `(actor_id, incarnation)`; it must be the
@@ -832,9 +879,14 @@ impl ActorLearner for LearnerService {
         if req.actor_id.is_empty() || req.actor_id.len() > MAX_ACTOR_ID_BYTES {
             return Err(status(ServiceError::BadActorId(req.actor_id.len())));
         }
-        self.shared
-            .registry
-            .handshake(&req.actor_id, req.incarnation);
+        if let Err(err) = self.shared.registry.handshake(
+            &req.actor_id,
+            req.incarnation,
+            self.shared.cfg.max_actors,
+        ) {
+            tracing::warn!(actor_id = %req.actor_id, error = %err, "actor refused");
+            return Err(status(err));
+        }
         self.shared.metrics.inc_handshakes();
         tracing::info!(actor_id = %req.actor_id, incarnation = req.incarnation, "actor handshake");
         let mut reply = self.shared.reply_template.clone();
@@ -920,5 +972,6 @@ impl ActorLearner for LearnerService {
     }
 }
 
+mod conn;
 #[cfg(test)]
 mod tests;

@@ -15,7 +15,7 @@ use common::wire;
 use learner::metrics::Metrics;
 use learner::service::{
     serve, Channels, PolicySnapshot, ServeError, ServiceConfig, Submitted, TlsIdentity,
-    DEFAULT_INITIAL_CREDITS,
+    DEFAULT_INITIAL_CREDITS, DEFAULT_MAX_ACTORS, DEFAULT_MAX_CONNECTIONS,
 };
 use minigrid::IMAGE_LEN;
 use tokio::sync::{mpsc, oneshot, watch};
@@ -38,6 +38,8 @@ fn config() -> ServiceConfig {
         auth_token: Some(TOKEN.into()),
         max_message_bytes: wire::DEFAULT_MAX_MESSAGE_BYTES,
         initial_credits: DEFAULT_INITIAL_CREDITS,
+        max_actors: DEFAULT_MAX_ACTORS,
+        max_connections: DEFAULT_MAX_CONNECTIONS,
     }
 }
 

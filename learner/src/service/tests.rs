@@ -30,6 +30,8 @@ fn config() -> ServiceConfig {
         max_message_bytes: wire::DEFAULT_MAX_MESSAGE_BYTES,
         // These tests read the stream's grants one by one: keep them few.
         initial_credits: 2,
+        max_actors: DEFAULT_MAX_ACTORS,
+        max_connections: DEFAULT_MAX_CONNECTIONS,
     }
 }
 
@@ -683,4 +685,36 @@ fn unusable_configs_are_refused_before_binding() {
         );
     }
     assert!(config().validate().is_ok());
+}
+
+#[tokio::test]
+async fn actors_past_the_limit_are_refused_and_a_known_one_may_rehandshake() {
+    let cfg = ServiceConfig {
+        max_actors: 2,
+        ..config()
+    };
+    let h = start(cfg, 4, None).await;
+    let mut client = h.client().await;
+    let hello = |id: &str, incarnation: u64| pb::HandshakeRequest {
+        actor_id: id.into(),
+        incarnation,
+        protocol_version: wire::PROTOCOL_VERSION,
+    };
+    for id in ["a", "b"] {
+        client.handshake(hello(id, 1)).await.expect("admitted");
+    }
+    let err = client
+        .handshake(hello("c", 1))
+        .await
+        .expect_err("third actor");
+    assert_eq!(err.code(), Code::ResourceExhausted);
+    assert!(err.message().contains("--max-actors"), "{}", err.message());
+    // A registered actor restarting (new incarnation) is not a new actor.
+    client
+        .handshake(hello("a", 2))
+        .await
+        .expect("restart admitted");
+    assert_eq!(h.metrics.actors_connected(), 2);
+    assert!(h.metrics.render().contains("bimrl_actors_refused_total 1"));
+    h.shutdown().await;
 }
