@@ -57,6 +57,10 @@ work=$(mktemp -d /tmp/bimrl-partition.XXXXXX)
 pids=()
 cleanup() {
     for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
+    # Whatever still runs in the namespace (the background pids above are
+    # those of the shells that started them): deleting a namespace kills
+    # nothing, and a leftover learner would eat a core for hours.
+    ip netns pids "$ns" 2>/dev/null | xargs -r kill -KILL 2>/dev/null || true
     wait 2>/dev/null || true
     ip netns del "$ns" 2>/dev/null || true
     if [[ ${KEEP:-0} == 1 ]]; then say "kept $work"; else rm -rf "$work"; fi
@@ -82,7 +86,7 @@ tasks_per_update = 4
 every_updates = 1_000_000
 tasks = 1
 EOF
-in_ns "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
+ip netns exec "$ns" "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
     --run-dir "$work/run" --checkpoint-every 0 >"$work/learner.log" 2>&1 &
 pids+=("$!")
 
@@ -113,7 +117,7 @@ if in_ns tc qdisc add dev lo root netem delay 100ms 20ms loss 2% 2>/dev/null; th
     actor_port=$port
 else
     shaping="nftables 2% random TCP drop + delay_relay.py 100±20 ms per direction (no netem qdisc in this kernel)"
-    in_ns python3 "$here/delay_relay.py" "$relay_port" "$port" 100 20 >"$work/relay.log" 2>&1 &
+    ip netns exec "$ns" python3 "$here/delay_relay.py" "$relay_port" "$port" 100 20 >"$work/relay.log" 2>&1 &
     pids+=("$!")
     relay_up() { in_ns bash -c "exec 3<>/dev/tcp/127.0.0.1/$relay_port" 2>/dev/null; }
     wait_for 10 "delay relay up" relay_up >/dev/null
@@ -132,7 +136,7 @@ EOF
 fi
 say "shaping: $shaping"
 
-in_ns "$bin/actor" --learner-addr "http://127.0.0.1:$actor_port" --num-envs 4 \
+ip netns exec "$ns" "$bin/actor" --learner-addr "http://127.0.0.1:$actor_port" --num-envs 4 \
     --actor-id partition-drill --seed 7 >"$work/actor.log" 2>&1 &
 pids+=("$!")
 connected() { [[ $(metric bimrl_actors_connected) == 1 ]]; }
@@ -234,4 +238,5 @@ printf '%-34s learner %ss, actor %ss (limit %ss)\n' "partition noticed" "$learne
 printf '%-34s %ss after healing (limit %ss)\n' "training recovered" "$recover_after" "$recover_s"
 printf '%-34s %s frames/s, %s versions\n' "after healing (10s)" "$(rate "$after_frames" 10)" "$after_versions"
 [[ -n ${CSV:-} ]] && say "samples in $csv"
-say "PASS"
+left=$(ip netns pids "$ns" | wc -l)
+say "PASS ($left processes left in $ns; the exit trap kills them)"
