@@ -5,13 +5,19 @@ order: what `tc netem delay` does to the packets of a link, for kernels
 without the netem qdisc (netns-partition.sh uses it only there).
 
 Usage: delay_relay.py LISTEN_PORT TARGET_PORT DELAY_MS JITTER_MS
-Listens and dials on 127.0.0.1 only. Runs until killed.
+Listens and dials on 127.0.0.1 only. Starts passing bytes through at once;
+SIGUSR1 turns the delay on, SIGUSR2 off again (a clean baseline through the
+same path). Runs until killed.
 """
 
 import asyncio
 import random
+import signal
 import sys
 import time
+
+# Whether chunks are delayed now (SIGUSR1 on, SIGUSR2 off).
+SHAPING = {"on": False}
 
 
 async def pump(reader, writer, delay_s, jitter_s, rng):
@@ -38,7 +44,8 @@ async def pump(reader, writer, delay_s, jitter_s, rng):
             data = await reader.read(65536)
             if not data:
                 break
-            due = time.monotonic() + max(0.0, rng.uniform(delay_s - jitter_s, delay_s + jitter_s))
+            delay = rng.uniform(delay_s - jitter_s, delay_s + jitter_s) if SHAPING["on"] else 0.0
+            due = time.monotonic() + max(0.0, delay)
             last_due = max(last_due, due)
             queue.put_nowait((last_due, data))
     except (ConnectionError, OSError):
@@ -66,8 +73,11 @@ async def main():
             pump(server_r, client_w, delay_s, jitter_s, rng),
         )
 
+    loop = asyncio.get_running_loop()
+    loop.add_signal_handler(signal.SIGUSR1, lambda: SHAPING.update(on=True))
+    loop.add_signal_handler(signal.SIGUSR2, lambda: SHAPING.update(on=False))
     server = await asyncio.start_server(handle, "127.0.0.1", listen)
-    print(f"relay 127.0.0.1:{listen} -> 127.0.0.1:{target}, {delay_ms}±{jitter_ms} ms", flush=True)
+    print(f"relay 127.0.0.1:{listen} -> 127.0.0.1:{target}, {delay_ms}±{jitter_ms} ms on SIGUSR1", flush=True)
     async with server:
         await server.serve_forever()
 

@@ -17,7 +17,8 @@
 # all ("Specified qdisc kind is unknown", even for prio), so there the loss is
 # an nftables rule dropping 2% of TCP packets at random (numgen) and the
 # delay a userspace relay in the namespace (delay_relay.py: each direction's
-# chunks delayed by 100 ± 20 ms, order kept) that the actor dials; the script
+# chunks delayed by 100 ± 20 ms, order kept, only while shaping; the clean
+# baseline takes the same path undelayed) that the actor dials; the script
 # says which it used. A namespace that cannot be made fails the drill.
 #
 # Usage: tests/drills/netns-partition.sh [--quick]
@@ -27,9 +28,9 @@
 # Needs root (ip netns), iproute2, nftables, curl, python3, and the release
 # binaries (built here if missing).
 set -euo pipefail
+DRILL=partition
 here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
-source "$here/../../scripts/env.sh"
-cd "$BIMRL_ROOT"
+source "$here/lib.sh"
 
 quick=0
 [[ ${1:-} == --quick ]] && quick=1
@@ -37,20 +38,8 @@ shape_s=${SHAPE_S:-$((quick ? 25 : 60))}
 cut_s=${CUT_S:-$((quick ? 35 : 60))}
 notice_s=${NOTICE_S:-30}
 recover_s=${RECOVER_S:-60}
-started=$(date +%s)
-say() { printf '[partition %3ds] %s\n' "$(($(date +%s) - started))" "$*"; }
-# To stderr: fail also runs inside command substitutions (set -e then stops
-# the script with the message shown).
-fail() { say "FAIL: $*" >&2; exit 1; }
-
 [[ $(id -u) == 0 ]] || fail "needs root to create a network namespace"
-for tool in ip nft curl python3; do
-    command -v "$tool" >/dev/null || fail "$tool is missing (apt install iproute2 nftables curl python3)"
-done
-if [[ ! -x $CARGO_TARGET_DIR/release/learner || ! -x $CARGO_TARGET_DIR/release/actor ]]; then
-    cargo build --release --quiet -p learner -p actor
-fi
-bin=$CARGO_TARGET_DIR/release
+need ip nft curl python3
 
 ns=bimrl-part-$$
 work=$(mktemp -d /tmp/bimrl-partition.XXXXXX)
@@ -74,38 +63,14 @@ in_ns ip link set lo up || fail "cannot bring up lo in $ns"
 port=50051
 mport=9100
 relay_port=50052
-cat >"$work/config.toml" <<'EOF'
-[run]
-variant = "rl2"
-env_id = "MiniGrid-Empty-5x5-v0"
-total_frames = 1_000_000_000
-[sampler]
-num_envs = 4
-tasks_per_update = 4
-[eval]
-every_updates = 1_000_000
-tasks = 1
-EOF
+tiny_config "$work/config.toml" rl2 4
 ip netns exec "$ns" "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
     --run-dir "$work/run" --checkpoint-every 0 >"$work/learner.log" 2>&1 &
 pids+=("$!")
 
-metric() {  # the first sample of metric $1, as an integer
-    in_ns curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null |
-        awk -v m="$1" '$1 == m && !seen { printf "%d\n", $2; seen = 1 }' || true
-}
-wait_for() {  # wait_for SECONDS DESCRIPTION COMMAND...: polls each second
-    local limit=$1 what=$2 t0
-    shift 2
-    t0=$(date +%s)
-    while ! "$@"; do
-        (($(date +%s) - t0 < limit)) || fail "$what: not within ${limit}s"
-        sleep 1
-    done
-    echo $(($(date +%s) - t0))
-}
+metric() { { in_ns curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null || true; } | pick "$1"; }
 up() { [[ -n $(metric bimrl_frames_total) ]]; }
-wait_for 60 "learner metrics up" up >/dev/null
+wait_until 60 "learner metrics up" up >/dev/null
 
 # Shaping: netem if the kernel has it, else nft loss + the delay relay.
 if in_ns tc qdisc add dev lo root netem delay 100ms 20ms loss 2% 2>/dev/null; then
@@ -118,10 +83,14 @@ if in_ns tc qdisc add dev lo root netem delay 100ms 20ms loss 2% 2>/dev/null; th
 else
     shaping="nftables 2% random TCP drop + delay_relay.py 100±20 ms per direction (no netem qdisc in this kernel)"
     ip netns exec "$ns" python3 "$here/delay_relay.py" "$relay_port" "$port" 100 20 >"$work/relay.log" 2>&1 &
-    pids+=("$!")
+    relay_pid=$!
+    pids+=("$relay_pid")
     relay_up() { in_ns bash -c "exec 3<>/dev/tcp/127.0.0.1/$relay_port" 2>/dev/null; }
-    wait_for 10 "delay relay up" relay_up >/dev/null
+    wait_until 10 "delay relay up" relay_up >/dev/null
+    # The relay passes bytes through undelayed until SIGUSR1, so the clean
+    # baseline takes the same path.
     shape_on() {
+        kill -USR1 "$relay_pid"
         in_ns nft -f - <<EOF
 table inet bimrl_shape {
     chain input {
@@ -131,7 +100,10 @@ table inet bimrl_shape {
 }
 EOF
     }
-    shape_off() { in_ns nft delete table inet bimrl_shape 2>/dev/null || true; }
+    shape_off() {
+        kill -USR2 "$relay_pid"
+        in_ns nft delete table inet bimrl_shape 2>/dev/null || true
+    }
     actor_port=$relay_port
 fi
 say "shaping: $shaping"
@@ -140,9 +112,9 @@ ip netns exec "$ns" "$bin/actor" --learner-addr "http://127.0.0.1:$actor_port" -
     --actor-id partition-drill --seed 7 >"$work/actor.log" 2>&1 &
 pids+=("$!")
 connected() { [[ $(metric bimrl_actors_connected) == 1 ]]; }
-wait_for 60 "actor connected" connected >/dev/null
+wait_until 60 "actor connected" connected >/dev/null
 training() { (($(metric bimrl_frames_total) > 0)); }
-wait_for 60 "first frames accepted" training >/dev/null
+wait_until 60 "first frames accepted" training >/dev/null
 
 csv=${CSV:-$work/samples.csv}
 echo "t_s,phase,frames_total,policy_version,actors_connected" >"$csv"
@@ -222,7 +194,7 @@ recovered() {
     sample recovery >/dev/null
     [[ $(metric bimrl_actors_connected) == 1 ]] && (($(metric bimrl_frames_total) > f_heal))
 }
-recover_after=$(wait_for "$recover_s" "training recovered after the partition" recovered)
+recover_after=$(wait_until "$recover_s" "training recovered after the partition" recovered)
 say "training recovered ${recover_after}s after the rule was removed"
 read -r after_frames after_versions < <(phase after 10)
 grep -q "panicked" "$work/learner.log" "$work/actor.log" && fail "a panic in the logs"

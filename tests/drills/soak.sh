@@ -23,9 +23,8 @@
 #   (default 30 minutes, BIMRL on MiniGrid-Empty-5x5-v0 with small updates;
 #   the test command runs --minutes 3).
 set -euo pipefail
-here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
-source "$here/../../scripts/env.sh"
-cd "$BIMRL_ROOT"
+DRILL=soak
+source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 
 minutes=30
 csv=""
@@ -45,14 +44,7 @@ if ! [[ $minutes =~ ^[0-9]+$ ]] || ((minutes < 2)); then
     exit 2
 fi
 total=$((minutes * 60))
-started=$(date +%s)
-say() { printf '[soak %4ds] %s\n' "$(($(date +%s) - started))" "$*"; }
-fail() { say "FAIL: $*" >&2; exit 1; }
-for tool in curl python3; do command -v "$tool" >/dev/null || fail "$tool is missing"; done
-if [[ ! -x $CARGO_TARGET_DIR/release/learner || ! -x $CARGO_TARGET_DIR/release/actor ]]; then
-    cargo build --release --quiet -p learner -p actor
-fi
-bin=$CARGO_TARGET_DIR/release
+need curl python3
 
 work=$(mktemp -d /tmp/bimrl-soak.XXXXXX)
 declare -A actor_pid=()
@@ -67,22 +59,7 @@ cleanup() {
 }
 trap cleanup EXIT INT TERM
 
-cat >"$work/config.toml" <<EOF
-[run]
-variant = "$variant"
-env_id = "MiniGrid-Empty-5x5-v0"
-total_frames = 1_000_000_000
-[sampler]
-num_envs = 4
-tasks_per_update = 8
-[ppo]
-epochs = 1
-minibatches = 1
-[eval]
-every_updates = 1_000_000
-tasks = 1
-EOF
-free_port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
+tiny_config "$work/config.toml" "$variant" 8
 port=$(free_port)
 mport=$(free_port)
 run=$work/run
@@ -92,16 +69,7 @@ start_learner() {  # start_learner [--resume]
     learner_pid=$!
 }
 metrics() { curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null || true; }
-metric() { metrics | awk -v m="$1" '$1 == m && !seen { printf "%d\n", $2; seen = 1 }'; }
-wait_until() {  # wait_until SECONDS WHAT COMMAND...
-    local limit=$1 what=$2 t0
-    shift 2
-    t0=$(date +%s)
-    until "$@"; do
-        (($(date +%s) - t0 < limit)) || fail "$what: not within ${limit}s"
-        sleep 0.5
-    done
-}
+metric() { metrics | pick "$1"; }
 start_actor() {  # start_actor K
     "$bin/actor" --learner-addr "http://127.0.0.1:$port" --num-envs 4 \
         --actor-id "soak-$1" >>"$work/actor-$1.log" 2>&1 &
@@ -110,10 +78,10 @@ start_actor() {  # start_actor K
 
 start_learner
 metrics_up() { [[ -n $(metric bimrl_frames_total) ]]; }
-wait_until 60 "learner metrics" metrics_up
+wait_until 60 "learner metrics" metrics_up >/dev/null
 for k in 1 2 3; do start_actor "$k"; done
 three() { [[ $(metric bimrl_actors_connected) == 3 ]]; }
-wait_until 90 "3 actors connected" three
+wait_until 90 "3 actors connected" three >/dev/null
 say "learner pid $learner_pid, 3 actors, ${minutes} min; work dir $work"
 
 series=${csv:-$work/series.csv}
@@ -178,7 +146,7 @@ while true; do
         wait "$learner_pid" || fail "the learner exited $? after SIGTERM"
         grep -q "checkpoint written" "$work/learner.log" || fail "no checkpoint written at SIGTERM"
         start_learner --resume
-        wait_until 90 "resumed learner metrics" metrics_up
+        wait_until 90 "resumed learner metrics" metrics_up >/dev/null
         v=$(metric bimrl_policy_version)
         ((v >= restart_version)) || fail "resumed at version $v < $restart_version"
         restarted_at=$(($(date +%s) - t0))

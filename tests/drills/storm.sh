@@ -19,9 +19,8 @@
 #   IDLE=300 UNAUTH=50, the test command's version). Prints a table; exits
 #   non-zero when a check fails.
 set -euo pipefail
-here=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
-source "$here/../../scripts/env.sh"
-cd "$BIMRL_ROOT"
+DRILL=storm
+source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 
 quick=0
 [[ ${1:-} == --quick ]] && quick=1
@@ -31,16 +30,8 @@ idle=${IDLE:-$((quick ? 300 : 1000))}
 unauth=${UNAUTH:-$((quick ? 50 : 200))}
 admit_s=${ADMIT_S:-120}
 rss_slack_mb=${RSS_SLACK_MB:-300}
-started=$(date +%s)
-say() { printf '[storm %3ds] %s\n' "$(($(date +%s) - started))" "$*"; }
-fail() { say "FAIL: $*" >&2; exit 1; }
-for tool in curl python3; do command -v "$tool" >/dev/null || fail "$tool is missing"; done
+need curl python3
 ((actors >= max_actors)) || fail "ACTORS ($actors) must be at least MAX_ACTORS ($max_actors)"
-if [[ ! -x $CARGO_TARGET_DIR/release/learner || ! -x $CARGO_TARGET_DIR/release/actor ]]; then
-    cargo build --release --quiet -p learner -p actor
-fi
-bin=$CARGO_TARGET_DIR/release
-
 work=$(mktemp -d /tmp/bimrl-storm.XXXXXX)
 pids=()
 learner_pid=""
@@ -51,19 +42,7 @@ cleanup() {
 }
 trap cleanup EXIT INT TERM
 
-cat >"$work/config.toml" <<'EOF'
-[run]
-variant = "rl2"
-env_id = "MiniGrid-Empty-5x5-v0"
-total_frames = 1_000_000_000
-[sampler]
-num_envs = 4
-tasks_per_update = 8
-[eval]
-every_updates = 1_000_000
-tasks = 1
-EOF
-free_port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
+tiny_config "$work/config.toml" rl2 8
 port=$(free_port)
 mport=$(free_port)
 export BIMRL_AUTH_TOKEN
@@ -71,21 +50,8 @@ BIMRL_AUTH_TOKEN=$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')
 "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
     --run-dir "$work/run" --checkpoint-every 0 --max-actors "$max_actors" >"$work/learner.log" 2>&1 &
 learner_pid=$!
-metric() {
-    curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null |
-        awk -v m="$1" '$1 == m && !seen { printf "%d\n", $2; seen = 1 }' || true
-}
+metric() { { curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null || true; } | pick "$1"; }
 rss_mb() { awk '/^VmRSS/ { printf "%d", $2 / 1024 }' "/proc/$learner_pid/status"; }
-wait_until() {  # wait_until SECONDS WHAT COMMAND...; prints the seconds it took
-    local limit=$1 what=$2 t0
-    shift 2
-    t0=$(date +%s)
-    until "$@"; do
-        (($(date +%s) - t0 < limit)) || fail "$what: not within ${limit}s"
-        sleep 1
-    done
-    echo $(($(date +%s) - t0))
-}
 start_actor() {  # start_actor ID
     "$bin/actor" --learner-addr "http://127.0.0.1:$port" --num-envs 1 \
         --actor-id "$1" >"$work/$1.log" 2>&1 &
