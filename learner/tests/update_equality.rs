@@ -1,9 +1,16 @@
 //! One learner update, for every variant, equals the reference update that
 //! the code before the performance work computed (same weights, same batch,
-//! same seeds) within 1e-5 relative: every loss statistic, and each weight
-//! tensor's change (its norm and four fixed random projections of it). So an
-//! optimisation that changes what an update computes fails here, and study
-//! results stay comparable across optimisations.
+//! same seeds): each weight tensor's change (its norm and four fixed random
+//! projections of it) within 1e-4 relative, with an absolute floor of 1e-4
+//! of the variant's largest change for tensors that barely move, and every
+//! loss statistic within 3e-2 relative. So an optimisation that changes what an update computes
+//! fails here, and study results stay comparable across optimisations.
+//!
+//! Why not tighter: libtorch picks its CPU kernels by processor, and the
+//! same code and reference differ by up to ~3e-5 relative in the losses on
+//! another CPU (seen: the reference written on the second session's machine,
+//! checked on an AMD EPYC in the third, at the reference's own commit), and
+//! by ~30% in the ~1e-6-sized changes of near-frozen biases.
 //!
 //! The reference lives in `tests/fixtures/update_reference.json`. It was
 //! written by this test with `BIMRL_WRITE_UPDATE_REFERENCE=1` on the code of
@@ -24,7 +31,16 @@ use learner::update::Learner;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-const REL_TOL: f64 = 1e-5;
+const REL_TOL: f64 = 1e-4;
+/// Loss statistics: the policy surrogate and approx-KL are means of terms
+/// that nearly cancel (~1e-4 of the total loss), and the gradient norm of
+/// later minibatches follows Adam's first steps, which turn sign noise in
+/// tiny gradients into full-size steps; across CPUs they differ by up to 1%
+/// (seen 0.94%). The weight changes above are the strict check.
+const STATS_REL_TOL: f64 = 3e-2;
+/// Of the variant's largest change norm: the floor for tensors that barely
+/// move, whose float noise is large relative to their own change.
+const FLOOR_OF_LARGEST: f64 = 1e-4;
 const PROJECTIONS: usize = 4;
 
 #[derive(Serialize, Deserialize, Debug)]
@@ -149,8 +165,8 @@ fn one_update(variant: &str) -> VariantReference {
     }
 }
 
-fn close(got: f64, want: f64, scale: f64) -> bool {
-    (got - want).abs() <= REL_TOL * scale.abs() + 1e-9
+fn close(got: f64, want: f64, scale: f64, floor: f64) -> bool {
+    (got - want).abs() <= REL_TOL * scale.abs() + floor + 1e-9
 }
 
 #[test]
@@ -183,21 +199,23 @@ fn one_update_equals_the_reference_update_for_every_variant() {
             .unwrap_or_else(|| panic!("variant {variant} of the reference is no longer a preset"));
         for (k, &w) in &want.stats {
             match got.stats.get(k) {
-                Some(&g) if close(g, w, w) => {}
+                Some(&g) if (g - w).abs() <= STATS_REL_TOL * w.abs() + 1e-9 => {}
                 other => failures.push(format!("{variant} stat {k}: {other:?} vs {w}")),
             }
         }
+        let largest = want.changes.values().map(|c| c.norm).fold(0.0, f64::max);
+        let floor = FLOOR_OF_LARGEST * largest;
         for (name, w) in &want.changes {
             let Some(g) = got.changes.get(name) else {
                 failures.push(format!("{variant} {name}: no such tensor now"));
                 continue;
             };
             // A random ±1 projection of an error e is about ‖e‖ in size.
-            let ok = close(g.norm, w.norm, w.norm)
+            let ok = close(g.norm, w.norm, w.norm, floor)
                 && g.projections
                     .iter()
                     .zip(&w.projections)
-                    .all(|(a, b)| close(*a, *b, 4.0 * w.norm));
+                    .all(|(a, b)| close(*a, *b, 4.0 * w.norm, floor));
             if !ok {
                 failures.push(format!(
                     "{variant} {name}: change norm {} vs {}, projections {:?} vs {:?}",
