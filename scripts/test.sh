@@ -43,9 +43,9 @@ if ldd "$native" | grep -E 'libtorch|libc10'; then
     exit 1
 fi
 "$BIMRL_PY_VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
-echo "[test] reliability drills (tests/drills): a soak with actor churn and a learner restart (3 min), a bad network and a partition in a network namespace, actor and connection storms"
+echo "[test] reliability drills (tests/drills): a soak with actor churn and a learner restart (5 min), a bad network and a partition in a network namespace, actor and connection storms"
 cargo build --release --quiet -p learner -p actor
-bash tests/drills/soak.sh --minutes 3
+bash tests/drills/soak.sh --minutes 5
 bash tests/drills/netns-partition.sh --quick
 bash tests/drills/storm.sh --quick
 echo "[test] Kubernetes manifests: render both overlays and validate against the API schemas"

@@ -2,13 +2,16 @@
 # Drill (issue 14.1): soak with churn. A learner and 3 actors on loopback for
 # MINUTES; every ~45 s one actor is SIGKILLed and started again, every ~5 min
 # (once in a short run) one is SIGSTOPped for 60 s, and the learner is
-# SIGTERMed and resumed once (at 40% of the run). Every 10 s the learner's RSS
-# and open file descriptors are sampled with its metrics.
+# SIGTERMed and resumed once (at 40% of the run; at 60 s in runs under 10
+# minutes, so the resumed learner lives long enough to settle). Every 10 s the
+# learner's RSS and open file descriptors are sampled with its metrics.
 #
 # Pass:
-#   - RSS growth after warm-up < 5% (in the resumed learner: the median of the
-#     samples in the last 15% of the run against the median of the 15% after
-#     its warm-up, the first quarter of its life);
+#   - RSS growth after warm-up < 5% (in the resumed learner: the peak of the
+#     samples in the last 15% of the run against the peak of the 15% after
+#     its warm-up, the first quarter of its life but at least 120 s: a fresh
+#     learner's RSS swings by ~15% between updates for its first ~2 minutes,
+#     until glibc's dynamic mmap threshold has risen, then holds still);
 #   - descriptors flat (the last 15%'s maximum at most 3 above the maximum of
 #     the window after warm-up: one in-flight reconnect per actor);
 #   - no panic in any log; policy versions never go down (also across the
@@ -21,7 +24,8 @@
 #
 # Usage: tests/drills/soak.sh [--minutes N] [--csv FILE] [--variant V]
 #   (default 30 minutes, BIMRL on MiniGrid-Empty-5x5-v0 with small updates;
-#   the test command runs --minutes 3).
+#   the test command runs --minutes 5, the shortest run whose windows after
+#   warm-up do not overlap).
 set -euo pipefail
 DRILL=soak
 source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
@@ -39,8 +43,8 @@ while (($#)); do
     esac
     shift
 done
-if ! [[ $minutes =~ ^[0-9]+$ ]] || ((minutes < 2)); then
-    echo "--minutes must be a whole number >= 2" >&2
+if ! [[ $minutes =~ ^[0-9]+$ ]] || ((minutes < 5)); then
+    echo "--minutes must be a whole number >= 5 (the RSS windows after warm-up need it)" >&2
     exit 2
 fi
 total=$((minutes * 60))
@@ -87,6 +91,7 @@ say "learner pid $learner_pid, 3 actors, ${minutes} min; work dir $work"
 series=${csv:-$work/series.csv}
 echo "t_s,learner_pid,rss_kb,fds,frames_total,policy_version,actors_connected" >"$series"
 restart_at=$((total * 2 / 5))
+((minutes < 10)) && restart_at=60
 restarted_at=""
 kills=0
 stops=0
@@ -180,20 +185,20 @@ grep -l "panicked" "$work"/*.log && fail "a panic in the logs above"
 set +e
 python3 - "$series" "$run/tasks.csv" "$run/metrics.csv" "$frames_total" "$restarted_at" "$total" \
     "$kills" "$stops" "$updates_total" <<'PY'
-import csv, statistics, sys
+import csv, sys
 series, ledger, metrics, frames_total, restarted, total, kills, stops, version = sys.argv[1:]
 frames_total, restarted, total = int(frames_total), int(restarted), int(total)
 rows = [r for r in csv.DictReader(open(series)) if r["rss_kb"]]
 after = [r for r in rows if int(r["t_s"]) >= restarted]
 life = total - restarted
-warm = restarted + life // 4
-win = max(0.15 * total, 20)
+warm = restarted + max(life // 4, 120)
+win = max(0.15 * total, 30)
 base = [r for r in after if warm <= int(r["t_s"]) < warm + win]
-last = [r for r in after if int(r["t_s"]) >= total - win]
+last = [r for r in after if int(r["t_s"]) >= max(total - win, warm + win)]
 if not base or not last:
     sys.exit(f"too few samples: {len(base)} after warm-up, {len(last)} at the end")
-rss0 = statistics.median(int(r["rss_kb"]) for r in base)
-rss1 = statistics.median(int(r["rss_kb"]) for r in last)
+rss0 = max(int(r["rss_kb"]) for r in base)
+rss1 = max(int(r["rss_kb"]) for r in last)
 fd0 = max(int(r["fds"]) for r in base)
 fd1 = max(int(r["fds"]) for r in last)
 growth = rss1 / rss0 - 1
@@ -206,7 +211,7 @@ ledger_frames = sum(int(t["frames"]) for t in tasks)
 m = [r for r in csv.DictReader(open(metrics)) if int(r["updates"]) == int(version)]
 csv_frames = int(m[-1]["frames"]) if m else -1
 checks = [
-    ("RSS growth after warm-up", f"{rss0/1024:.0f} -> {rss1/1024:.0f} MiB ({growth*100:+.1f}%)", "< +5%", growth < 0.05),
+    ("RSS peak growth after warm-up", f"{rss0/1024:.0f} -> {rss1/1024:.0f} MiB ({growth*100:+.1f}%)", "< +5%", growth < 0.05),
     ("open descriptors", f"max {fd0} -> max {fd1}", "<= +3", fd1 <= fd0 + 3),
     ("frames: metric vs tasks.csv", f"{frames_total} vs {ledger_frames} ({len(tasks)} tasks)", "equal", frames_total == ledger_frames),
     (f"frames: metrics.csv at update {version}", f"{csv_frames}", "equal", csv_frames == frames_total),
