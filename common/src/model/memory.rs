@@ -86,6 +86,20 @@ impl MemoryState {
         }
     }
 
+    /// A copy with tensors of its own (for passes that write in place).
+    pub fn deep_copy(&self) -> MemoryState {
+        MemoryState {
+            epi_keys: self.epi_keys.copy(),
+            epi_values: self.epi_values.copy(),
+            hebb_keys: self.hebb_keys.copy(),
+            hebb_values: self.hebb_values.copy(),
+            refs: self.refs.copy(),
+            len: self.len.copy(),
+            hebb: self.hebb.copy(),
+            hebb_written: self.hebb_written.copy(),
+        }
+    }
+
     /// A copy cut off from the autograd graph.
     pub fn detach(&self) -> MemoryState {
         MemoryState {
@@ -308,7 +322,7 @@ impl Memory {
         state: &mut MemoryState,
         q: &MemoryQueries,
         controller: &Tensor,
-        exclusive: bool,
+        in_place: bool,
     ) -> MemoryRead {
         let n = q.epi_key.size()[0];
         let k = self.key_size;
@@ -325,7 +339,7 @@ impl Memory {
             self.epi_read_value.forward(&epi),
         );
         let referenced = attention.mean_dim(1, false, Kind::Float).detach();
-        if exclusive {
+        if in_place {
             let _ = state.refs.g_add_(&referenced);
         } else {
             state.refs = &state.refs + referenced;
@@ -540,26 +554,54 @@ impl Memory {
     /// Multi-head attention of one query `[N, V]` over `S` tokens `[N, S, V]`:
     /// the output and the attention `[N, heads, 1, S]`.
     fn combine(&self, query: &Tensor, keys: &Tensor, values: &Tensor) -> (Tensor, Tensor) {
+        let (k, v) = self.combine_heads(keys, values);
+        self.combine_projected(query, &k, &v)
+    }
+
+    /// The combining attention's per-head keys and values of readout tokens
+    /// `[.., S, V]`: `[.., heads, S, d]` each. They depend on the tokens
+    /// alone, so a pass with precomputed tokens projects every step at once.
+    pub fn combine_heads(&self, keys: &Tensor, values: &Tensor) -> (Tensor, Tensor) {
+        let heads = self.cfg.combine_heads;
+        let d = self.value_size / heads;
+        let split = |x: Tensor| {
+            let mut shape = x.size();
+            let s = shape.len();
+            shape[s - 1] = heads;
+            shape.push(d);
+            x.reshape(shape.as_slice()).transpose(-3, -2)
+        };
+        (
+            split(self.combine_k.forward(keys)),
+            split(self.combine_v.forward(values)),
+        )
+    }
+
+    /// The combined readout of the controller's previous state, flattened
+    /// `controller [N, U·H]`, over per-head token keys and values
+    /// `[N, heads, S, d]` from [`Memory::combine_heads`].
+    pub fn combine_readouts_projected(
+        &self,
+        controller: &Tensor,
+        keys: &Tensor,
+        values: &Tensor,
+    ) -> Tensor {
+        let query = self
+            .combine_query2
+            .forward(&self.combine_query1.forward(controller));
+        self.combine_projected(&query, keys, values).0
+    }
+
+    fn combine_projected(&self, query: &Tensor, k: &Tensor, v: &Tensor) -> (Tensor, Tensor) {
         let n = query.size()[0];
-        let s = keys.size()[1];
         let heads = self.cfg.combine_heads;
         let d = self.value_size / heads;
         let q = self.combine_q.forward(query).reshape([n, heads, 1, d]);
-        let k = self
-            .combine_k
-            .forward(keys)
-            .reshape([n, s, heads, d])
-            .transpose(1, 2);
-        let v = self
-            .combine_v
-            .forward(values)
-            .reshape([n, s, heads, d])
-            .transpose(1, 2);
         let att =
             (q.matmul(&k.transpose(2, 3)) * (1.0 / (d as f64).sqrt())).softmax(3, Kind::Float);
         let out = self
             .combine_out
-            .forward(&att.matmul(&v).reshape([n, self.value_size]));
+            .forward(&att.matmul(v).reshape([n, self.value_size]));
         (out, att)
     }
 
@@ -567,8 +609,8 @@ impl Memory {
     /// output `o3 [N, V]` (detached: the memory does not train the controller
     /// through its contents).
     ///
-    /// With `exclusive` the state's tensors are updated in place (acting
-    /// under no-grad, where nobody else holds them); otherwise out of place,
+    /// With `in_place` the state's tensors are updated in place (passes
+    /// under no-grad on a state nobody else holds); otherwise out of place,
     /// keeping the autograd graph.
     /// Returns the encoded episodic value written `[N, V]`.
     pub fn write(
@@ -576,7 +618,7 @@ impl Memory {
         state: &mut MemoryState,
         q: &MemoryQueries,
         o3: &Tensor,
-        exclusive: bool,
+        in_place: bool,
     ) -> Tensor {
         let o3 = o3.detach();
         let epi_value = self.epi_value.forward(&o3);
@@ -591,7 +633,7 @@ impl Memory {
             (&mut state.hebb_keys, &q.hebb_key * &room),
             (&mut state.hebb_values, hebb_value * &room),
         ];
-        if exclusive {
+        if in_place {
             let rows = Tensor::arange(n, (Kind::Int64, o3.device()));
             let cols = state.len.clamp_max((cap - 1) as f64).to_kind(Kind::Int64);
             let index = [Some(rows), Some(cols)];

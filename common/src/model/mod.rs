@@ -465,11 +465,22 @@ impl Model {
             // pass reads the memory for all steps in a few batched calls.
             let fresh = task_flags.first().copied().unwrap_or(false)
                 && inputs.task_start.get(0).min().double_value(&[]) == 1.0;
-            let two_pass = !exclusive && gi.requires_grad() && fresh && self.memory.is_some();
+            let graph = gi.requires_grad();
+            let two_pass = !exclusive && graph && fresh && self.memory.is_some();
             let pass = match (&self.memory, &queries) {
                 (Some(mem), Some(q)) if two_pass => {
+                    // No graph is built in the first pass, so nothing holds the
+                    // memory's tensors for a backward: its writes go in place,
+                    // into a copy of the starting state.
                     let first = tch::no_grad(|| {
-                        self.levels_loop(&cx, &h0, LoopMemory::Live(q, mem_state, false, true))
+                        let live = LiveMemory {
+                            queries: q,
+                            state: mem_state.as_ref().map(memory::MemoryState::deep_copy),
+                            in_place: true,
+                            record: true,
+                            diagnose: false,
+                        };
+                        self.levels_loop(&cx, &h0, LoopMemory::Live(live))
                     });
                     let tokens =
                         self.memory_tokens(mem, q, &first, &inputs.episode_start, t_len, n);
@@ -482,7 +493,23 @@ impl Model {
                     }
                 }
                 (Some(_), Some(q)) => {
-                    self.levels_loop(&cx, &h0, LoopMemory::Live(q, mem_state, exclusive, false))
+                    // Acting owns its state; any other pass without a graph
+                    // (the learner's current-weights pass) writes in place
+                    // into a copy. Memory diagnostics only outside acting:
+                    // acting and recomputing never pay for them.
+                    let in_place = exclusive || !graph;
+                    let state = match (&mem_state, exclusive) {
+                        (Some(ms), false) if in_place => Some(ms.deep_copy()),
+                        _ => mem_state,
+                    };
+                    let live = LiveMemory {
+                        queries: q,
+                        state,
+                        in_place,
+                        record: false,
+                        diagnose: !exclusive,
+                    };
+                    self.levels_loop(&cx, &h0, LoopMemory::Live(live))
                 }
                 _ => self.levels_loop(&cx, &h0, LoopMemory::None),
             };
@@ -574,23 +601,27 @@ impl Model {
         let mut events = Vec::new();
         let mut hebb_attention = Vec::new();
         let mut consolidations = Vec::new();
-        let (mem, q_steps, mut mem_state, exclusive, record, tokens) = match memory {
-            LoopMemory::Live(q, ms, exclusive, record) => (
+        let (mem, q_steps, mut mem_state, in_place, record, diagnose, tokens) = match memory {
+            LoopMemory::Live(live) => (
                 self.memory.as_ref(),
-                Some(q.split_steps(n)),
-                ms,
-                exclusive,
-                record,
+                Some(live.queries.split_steps(n)),
+                live.state,
+                live.in_place,
+                live.record,
+                live.diagnose,
                 None,
             ),
-            LoopMemory::Tokens(tokens) => {
-                (self.memory.as_ref(), None, None, false, false, Some(tokens))
-            }
-            LoopMemory::None => (None, None, None, false, false, None),
+            LoopMemory::Tokens(tokens) => (
+                self.memory.as_ref(),
+                None,
+                None,
+                false,
+                false,
+                false,
+                Some(tokens),
+            ),
+            LoopMemory::None => (None, None, None, false, false, false, None),
         };
-        // Memory diagnostics only on a plain live pass outside acting (the
-        // learner's current-weights pass): acting and recomputing never pay.
-        let diagnose = !exclusive && !record;
         for ti in 0..t_len {
             let t = ti as i64;
             if cx.task_flags[ti] {
@@ -633,7 +664,7 @@ impl Model {
                         }
                         ms.reset_task(&cx.keep_task.get(t));
                     }
-                    let r = mem.read(ms, &q[ti], &h3, exclusive);
+                    let r = mem.read(ms, &q[ti], &h3, in_place);
                     if diagnose && mem.hebbian() {
                         // [N, heads, 1, S] → mean weight on the Hebbian token [N].
                         hebb_attention.push(r.token_attention.select(3, 1).mean_dim(
@@ -645,7 +676,7 @@ impl Model {
                     Some(r.combined)
                 }
                 (Some(mem), _, _, Some(tok)) => {
-                    Some(mem.combine_readouts(&h3, &tok.keys[ti], &tok.values[ti]).0)
+                    Some(mem.combine_readouts_projected(&h3, &tok.keys[ti], &tok.values[ti]))
                 }
                 _ => None,
             };
@@ -662,7 +693,7 @@ impl Model {
             if let (Some(mem), Some(ms), Some(q)) = (mem, mem_state.as_mut(), q_steps.as_ref()) {
                 // The write needs this step's o3 now.
                 let o3 = cx.controller.output(&flat_controller(&h));
-                written.push(mem.write(ms, &q[ti], &o3, exclusive));
+                written.push(mem.write(ms, &q[ti], &o3, in_place));
                 outs.push(o3);
             }
             after.push(h.shallow_clone());
@@ -731,6 +762,9 @@ impl Model {
         } else {
             (ek.reshape([t_len, n, 1, -1]), ev.reshape([t_len, n, 1, -1]))
         };
+        // [T, N, heads, S, d]: the combining attention's keys and values of
+        // every step in two calls instead of two per step.
+        let (keys, values) = mem.combine_heads(&keys, &values);
         ReadoutTokens {
             keys: keys.unbind(0),
             values: values.unbind(0),
@@ -846,20 +880,29 @@ struct StepContext<'a> {
 
 /// How the levels loop gets the controller's memory readouts.
 enum LoopMemory<'a> {
-    /// Read and write a live memory: queries, state, `exclusive`, `record`.
-    Live(
-        &'a memory::MemoryQueries,
-        Option<memory::MemoryState>,
-        bool,
-        bool,
-    ),
+    /// Read and write a live memory.
+    Live(LiveMemory<'a>),
     /// Combine precomputed readout tokens (the second pass).
     Tokens(ReadoutTokens),
     /// No memory.
     None,
 }
 
-/// Per-step readout tokens `[N, S, V]` (episodic, then Hebbian).
+/// A live memory for one levels pass.
+struct LiveMemory<'a> {
+    queries: &'a memory::MemoryQueries,
+    state: Option<memory::MemoryState>,
+    /// Writes and reference counts update the state's tensors in place:
+    /// only where no graph is built and no one else holds them.
+    in_place: bool,
+    /// Return the Hebbian consolidations as events (for the second pass).
+    record: bool,
+    /// Collect the memory diagnostics (Hebbian attention, matrix norms).
+    diagnose: bool,
+}
+
+/// Per-step readout tokens (episodic, then Hebbian) as the combining
+/// attention's per-head keys and values `[N, heads, S, d]`.
 struct ReadoutTokens {
     keys: Vec<Tensor>,
     values: Vec<Tensor>,
