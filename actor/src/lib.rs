@@ -96,25 +96,6 @@ pub struct Args {
     pub seed: Option<u64>,
 }
 
-/// Parses `cpu` / `cuda` / `cuda:N`.
-fn parse_device(name: &str) -> Result<Device> {
-    let cuda = |i| {
-        if tch::Cuda::is_available() {
-            Ok(Device::Cuda(i))
-        } else {
-            bail!("--device {name}: no CUDA device is available to libtorch")
-        }
-    };
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => cuda(0),
-        other => match other.strip_prefix("cuda:").and_then(|i| i.parse().ok()) {
-            Some(i) => cuda(i),
-            None => bail!("unknown device {other:?}: use cpu, cuda or cuda:N"),
-        },
-    }
-}
-
 /// `hostname-pid`.
 fn default_actor_id() -> String {
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
@@ -290,7 +271,7 @@ pub fn run(args: Args) -> Result<()> {
     if args.num_envs == 0 {
         bail!("--num-envs must be at least 1");
     }
-    let device = parse_device(&args.device)?;
+    let device = common::edge::parse_device(&args.device)?;
     tch::set_num_threads(args.threads);
     let actor_id = args.actor_id.clone().unwrap_or_else(default_actor_id);
     let slot = seed_slot(args.seed, &actor_id)?;
@@ -336,19 +317,6 @@ pub fn run(args: Args) -> Result<()> {
         "actor stopped"
     );
     Ok(())
-}
-
-/// Installs the `tracing` subscriber of the binary: human-readable lines
-/// on stderr, filtered by `RUST_LOG` (default `info`).
-pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        // Colour codes only for a person at a terminal, not in log files.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
 }
 
 /// Sets the stop flag on SIGINT or SIGTERM; exits the process if the

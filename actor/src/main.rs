@@ -3,7 +3,7 @@
 use clap::Parser;
 
 fn main() {
-    actor::init_tracing();
+    common::edge::init_tracing();
     let args = actor::Args::parse();
     if let Err(err) = actor::run(args) {
         eprintln!("error: {err:#}");

@@ -5,9 +5,8 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, Context, Result};
 use clap::Parser;
-use tch::Device;
 use tonic_health::pb::health_check_response::ServingStatus;
 
 use crate::config::TrainConfig;
@@ -218,24 +217,6 @@ pub fn health_check(addr: &str, timeout: Duration) -> Result<ServingStatus> {
     })
 }
 
-/// Parses `cpu` / `cuda` / `cuda:N`.
-pub fn parse_device(name: &str) -> Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => {
-            if !tch::Cuda::is_available() {
-                bail!("--device cuda: no CUDA device is available to libtorch");
-            }
-            Ok(Device::Cuda(0))
-        }
-        other => match other.strip_prefix("cuda:").and_then(|i| i.parse().ok()) {
-            Some(i) if tch::Cuda::is_available() => Ok(Device::Cuda(i)),
-            Some(_) => bail!("--device {other}: no CUDA device is available to libtorch"),
-            None => bail!("unknown device {other:?}: use cpu, cuda or cuda:N"),
-        },
-    }
-}
-
 /// Defaults, variant preset, `--config` file, then the command-line overrides.
 pub fn resolve_config(args: &Args) -> Result<TrainConfig> {
     let user = match &args.config {
@@ -333,7 +314,7 @@ pub fn run(args: Args) -> Result<()> {
                 out: out.clone(),
                 step_ms: *step_ms,
             };
-            let done = crate::video::watch(&opts, parse_device(&args.device)?)?;
+            let done = crate::video::watch(&opts, common::edge::parse_device(&args.device)?)?;
             for (seed, returns) in &done.tasks {
                 let r: Vec<String> = returns.iter().map(|r| format!("{r:.2}")).collect();
                 println!("task seed {seed}: returns by episode {}", r.join(" "));
@@ -357,7 +338,7 @@ pub fn run(args: Args) -> Result<()> {
         std::process::exit(1);
     }
     let cfg = resolve_config(&args)?;
-    let device = parse_device(&args.device)?;
+    let device = common::edge::parse_device(&args.device)?;
     if args.describe {
         let agent = common::model::Agent::new(&cfg.model_config()?, device, cfg.run.seed);
         print!("{}", agent.describe());
@@ -435,19 +416,6 @@ pub fn run(args: Args) -> Result<()> {
         "starting the distributed learner"
     );
     crate::distributed::run_distributed(cfg, &run_dir, device, opts)
-}
-
-/// Installs the `tracing` subscriber of the binaries: human-readable lines
-/// on stderr, filtered by `RUST_LOG` (default `info`).
-pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        // Colour codes only for a person at a terminal, not in log files.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
 }
 
 #[cfg(test)]

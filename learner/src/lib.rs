@@ -42,4 +42,4 @@ pub mod trainer;
 pub mod update;
 pub mod video;
 
-pub use cli::{init_tracing, run, Args};
+pub use cli::{run, Args};

@@ -3,7 +3,7 @@
 use clap::Parser;
 
 fn main() {
-    learner::init_tracing();
+    common::edge::init_tracing();
     let args = learner::Args::parse();
     if let Err(err) = learner::run(args) {
         eprintln!("error: {err:#}");

@@ -15,8 +15,8 @@ use std::collections::BTreeMap;
 use common::model::decoders::Decoders;
 use common::model::layers::RunningNorm;
 use common::model::{
-    action_log_probs, policy_entropy, Agent, ExplorationBonus, RecurrentState, SequenceInputs,
-    SequenceOutput, GROUP_HEBB_META, GROUP_MODEL, GROUP_POLICY, OBS_DIM,
+    Agent, ExplorationBonus, RecurrentState, SequenceInputs, SequenceOutput, GROUP_HEBB_META,
+    GROUP_MODEL, GROUP_POLICY, OBS_DIM,
 };
 use common::rollout::TaskTrajectory;
 use minigrid::splitmix::SplitMix64;
@@ -26,14 +26,13 @@ use crate::batch::{per_task_to_tensor, tensor_to_per_task, TaskBatch};
 use crate::buffer::TaskBuffer;
 use crate::config::{TrainConfig, ValueTarget};
 use crate::exploration::{bebold_bonus, first_visit, hyperx_weight, Rnd};
-use crate::losses::elbo::{kl_term, reconstruction, DecodePairs, ElboData};
 use crate::losses::gae::{gae, k_step_returns};
 use crate::losses::masked_mean;
-use crate::losses::ppo::{normalize, policy_loss, value_loss};
-use crate::losses::regularizers::{hebbian_l2, retrieval_loss};
-use crate::losses::value_prediction::value_prediction_loss;
 use crate::optim::{linear_anneal, step_lr, Adam};
 use crate::profile::Sections;
+
+mod terms;
+use terms::{Minibatch, WeightedSum};
 
 /// Losses and diagnostics of one update (means over its minibatches).
 pub type UpdateStats = BTreeMap<&'static str, f64>;
@@ -162,54 +161,6 @@ fn model_group(name: &str) -> usize {
     } else {
         GROUP_MODEL
     }
-}
-
-#[allow(clippy::too_many_arguments)]
-/// `[P]`-sized decode pairs over a `[T, B]` batch: for each of the chosen
-/// tasks, `times` source times × `decode` decode times, horizons 1 + n, with
-/// the target of horizon i at decode time + `offset` + i.
-fn sample_pairs(
-    rng: &mut SplitMix64,
-    lengths: &[usize],
-    tasks: &[usize],
-    b: usize,
-    times: usize,
-    decode: usize,
-    horizons: usize,
-    offset: usize,
-    device: Device,
-) -> Option<DecodePairs> {
-    let mut latent_rows = Vec::new();
-    let mut rows = Vec::new();
-    let mut valid = Vec::new();
-    for &j in tasks {
-        let len = lengths[j];
-        if len == 0 {
-            continue;
-        }
-        for _ in 0..times {
-            let t = (rng.next_u64() % len as u64) as usize;
-            for _ in 0..decode {
-                let d = (rng.next_u64() % len as u64) as usize;
-                latent_rows.push((t * b + j) as i64);
-                for i in 0..horizons {
-                    let u = d + offset + i;
-                    rows.push((u.min(len - 1) * b + j) as i64);
-                    valid.push(if u < len { 1f32 } else { 0.0 });
-                }
-            }
-        }
-    }
-    if latent_rows.is_empty() {
-        return None;
-    }
-    let p = latent_rows.len() as i64;
-    let h = horizons as i64;
-    Some(DecodePairs {
-        latent_rows: Tensor::from_slice(&latent_rows).to_device(device),
-        rows: Tensor::from_slice(&rows).reshape([p, h]).to_device(device),
-        valid: Tensor::from_slice(&valid).reshape([p, h]).to_device(device),
-    })
 }
 
 /// Concatenates per-chunk outputs along time (truncated BPTT).
@@ -656,7 +607,7 @@ impl Learner {
         stats
     }
 
-    #[allow(clippy::too_many_arguments, clippy::assign_op_pattern)]
+    #[allow(clippy::too_many_arguments)]
     fn minibatch_step(
         &mut self,
         tasks: &[TaskTrajectory],
@@ -674,7 +625,6 @@ impl Learner {
         refs.extend(extra.iter());
         let batch = TaskBatch::new(&refs, latent, self.device);
         let (t_len, b) = (batch.t_len, batch.b);
-        let rows = t_len * b;
         // PPO and value losses only on the current batch's tasks.
         let mut current = vec![0f32; b as usize];
         current[..n_current].iter_mut().for_each(|c| *c = 1.0);
@@ -682,229 +632,61 @@ impl Learner {
             .to_device(self.device)
             .unsqueeze(0);
         let policy_mask = &batch.valid * &current;
-        let pad = |v: Vec<Vec<f32>>| {
-            let mut v = v;
+        let pad = |per_task: &[Vec<f32>]| {
+            let mut v: Vec<Vec<f32>> = chosen.iter().map(|&i| per_task[i].clone()).collect();
             v.extend(extra.iter().map(|t| vec![0.0; t.len()]));
             per_task_to_tensor(&v, t_len, self.device)
         };
-        let adv = pad(chosen.iter().map(|&i| advantages[i].clone()).collect());
-        let ret = pad(chosen.iter().map(|&i| returns[i].clone()).collect());
-        let old_v = pad(chosen.iter().map(|&i| values0[i].clone()).collect());
-        let vp_t = pad(chosen.iter().map(|&i| vp_targets[i].clone()).collect());
+        let (advantages, returns) = (pad(advantages), pad(returns));
+        let (old_values, vp_targets) = (pad(values0), pad(vp_targets));
         self.lap("minibatch assembly");
 
         let out = self.forward(&batch.inputs, b);
         self.lap(RECOMPUTE_LAPS[epoch.min(RECOMPUTE_LAPS.len() - 1)]);
-        let logp = action_log_probs(&out.logits, &batch.actions);
-        let entropy = masked_mean(&policy_entropy(&out.logits), &policy_mask);
-        let adv = if self.cfg.ppo.normalize_advantages {
-            normalize(&adv, &policy_mask)
-        } else {
-            adv
+        let mb = Minibatch {
+            batch,
+            out,
+            tasks,
+            chosen,
+            policy_mask,
+            advantages,
+            returns,
+            old_values,
+            vp_targets,
         };
-        let pl = policy_loss(
-            &logp,
-            &batch.behaviour_log_probs,
-            &adv,
-            self.cfg.ppo.clip,
-            &policy_mask,
-        );
-        let vl = value_loss(
-            &out.values,
-            &old_v,
-            &ret,
-            self.cfg.ppo.value_clip,
-            &policy_mask,
-        );
-        let p = &self.cfg.ppo;
-        // Every weighted term of the total, named, so a term that swamps the
-        // others shows in its share and a non-finite one can be named.
-        let mut terms: Vec<(&'static str, Tensor)> = vec![
-            ("policy", pl.pg_loss.shallow_clone()),
-            ("value", &vl * p.value_coef),
-            ("entropy", -&entropy * p.entropy_coef),
-        ];
-        let mut loss = &pl.pg_loss + &vl * p.value_coef - &entropy * p.entropy_coef;
         let mut stats = BTreeMap::new();
-        // Clip fraction by the policy lag of each task (current tasks only).
-        let lag_of = |i: usize| {
-            (self.updates.saturating_sub(tasks[i].policy_version) as usize)
-                .min(CLIPFRAC_BY_LAG.len() - 1)
-        };
-        let clipped = tch::no_grad(|| {
-            let ratio = (&logp - &batch.behaviour_log_probs).exp();
-            let c = (ratio - 1.0)
-                .abs()
-                .gt(self.cfg.ppo.clip)
-                .to_kind(Kind::Float)
-                * &policy_mask;
-            (
-                Vec::<f32>::try_from(c.sum_dim_intlist(0, false, Kind::Float)).unwrap_or_default(),
-                Vec::<f32>::try_from(policy_mask.sum_dim_intlist(0, false, Kind::Float))
-                    .unwrap_or_default(),
-            )
-        });
-        for (j, &i) in chosen.iter().enumerate() {
-            let bucket = lag_of(i);
-            if let (Some(c), Some(n)) = (clipped.0.get(j), clipped.1.get(j)) {
-                *stats.entry(LAG_CLIPPED[bucket]).or_insert(0.0) += f64::from(*c);
-                *stats.entry(LAG_STEPS[bucket]).or_insert(0.0) += f64::from(*n);
-            }
-        }
-        stats.insert("losses/policy", pl.pg_loss.double_value(&[]));
-        stats.insert("losses/value", vl.double_value(&[]));
-        stats.insert("losses/entropy", entropy.double_value(&[]));
-        stats.insert("losses/clipfrac", pl.clipfrac);
-        stats.insert("losses/approx_kl", pl.approx_kl);
+        let ppo = self.ppo_terms(&mb, &mut stats);
         self.lap("PPO terms");
-
-        let lengths = batch.lengths.clone();
-        let all: Vec<usize> = (0..b as usize).collect();
-        let cur: Vec<usize> = (0..n_current).collect();
-        // ELBO over every task of the minibatch (current + buffer).
-        if let (Some(dec), Some(m), Some(mu), Some(lv)) = (
-            &self.decoders,
-            decoder_latent(&out),
-            &out.latent_mean,
-            &out.latent_logvar,
-        ) {
-            let e = &self.cfg.elbo;
-            if e.coef > 0.0 {
-                let h = 1 + dec.n_step() as usize;
-                if let Some(pairs) = sample_pairs(
-                    &mut self.rng,
-                    &lengths,
-                    &all,
-                    b as usize,
-                    e.elbo_times,
-                    e.decode_times,
-                    h,
-                    0,
-                    self.device,
-                ) {
-                    let data = ElboData {
-                        latent: &m,
-                        obs: &batch.obs.reshape([rows, OBS_DIM]),
-                        next_obs: &batch.next_obs.reshape([rows, OBS_DIM]),
-                        actions: &batch.actions.reshape([rows]),
-                        rewards: &batch.rewards.reshape([rows]),
-                    };
-                    let rec = reconstruction(dec, &data, &pairs, e.horizon_discount);
-                    let kl = kl_term(mu, lv, &batch.valid, e.kl_to_prior);
-                    let elbo = &rec.state * e.state_coef
-                        + &rec.reward * e.reward_coef
-                        + &rec.action * e.action_coef
-                        + &kl * e.kl_weight;
-                    stats.insert("losses/elbo_state", rec.state.double_value(&[]));
-                    stats.insert("losses/elbo_reward", rec.reward.double_value(&[]));
-                    stats.insert("losses/elbo_action", rec.action.double_value(&[]));
-                    stats.insert("losses/elbo_kl", kl.double_value(&[]));
-                    terms.push(("elbo", &elbo * e.coef));
-                    loss = loss + elbo * e.coef;
-                }
-            }
-        }
+        let elbo = self.elbo_terms(&mb, &mut stats);
         self.lap("ELBO terms");
-        // Level-2 value prediction on the current tasks.
-        if let (Some(dec), Some(o2)) = (&self.decoders, &out.value_predictor_out) {
-            let v = &self.cfg.value_prediction;
-            if v.coef > 0.0 {
-                let h = 1 + dec.value_n_step() as usize;
-                let mut rng_a = SplitMix64::for_seed(self.rng.next_u64());
-                let mut rng_b = rng_a.clone();
-                let pairs = sample_pairs(
-                    &mut rng_a,
-                    &lengths,
-                    &cur,
-                    b as usize,
-                    v.times,
-                    v.decode_times,
-                    h,
-                    0,
-                    self.device,
-                );
-                let targets = sample_pairs(
-                    &mut rng_b,
-                    &lengths,
-                    &cur,
-                    b as usize,
-                    v.times,
-                    v.decode_times,
-                    h,
-                    1,
-                    self.device,
-                );
-                if let (Some(pairs), Some(targets)) = (pairs, targets) {
-                    let o2 = o2.reshape([rows, -1]);
-                    if let Some(vp) = value_prediction_loss(
-                        dec,
-                        &o2,
-                        &batch.obs.reshape([rows, OBS_DIM]),
-                        &batch.actions.reshape([rows]),
-                        &vp_t.reshape([rows]),
-                        &pairs,
-                        &targets,
-                    ) {
-                        stats.insert("losses/value_prediction", vp.double_value(&[]));
-                        terms.push(("value_prediction", &vp * v.coef));
-                        loss = loss + vp * v.coef;
-                    }
-                }
-            }
-        }
+        let value_prediction = self.value_prediction_terms(&mb, &mut stats);
         self.lap("value-prediction terms");
-        // Memory losses.
-        if let Some(mem) = &self.agent.model.memory {
-            let ml = &self.cfg.memory_loss;
-            if ml.retrieval_coef > 0.0 {
-                if let Some(events) = &out.memory_events {
-                    let q = ml.retrieval_events.max(1);
-                    let mut times = Vec::with_capacity(b as usize * q);
-                    for &len in &lengths {
-                        for _ in 0..q {
-                            times.push((self.rng.next_u64() % len.max(1) as u64) as i64);
-                        }
-                    }
-                    let times = Tensor::from_slice(&times)
-                        .reshape([b, q as i64])
-                        .to_device(self.device);
-                    let episode = episode_ids(&batch, self.device);
-                    let rl = retrieval_loss(mem, events, &episode, &policy_mask, &times);
-                    stats.insert("losses/memory_retrieval", rl.double_value(&[]));
-                    terms.push(("memory_retrieval", &rl * ml.retrieval_coef));
-                    loss = loss + rl * ml.retrieval_coef;
-                }
-            }
-            if ml.hebb_l2 > 0.0
-                && self
-                    .agent
-                    .config()
-                    .memory
-                    .as_ref()
-                    .is_some_and(|m| m.hebbian)
-            {
-                let l2 = hebbian_l2(&mem.hebb_a, &mem.hebb_b, ml.hebb_l2);
-                stats.insert("losses/hebb_l2", l2.double_value(&[]));
-                terms.push(("hebb_l2", l2.shallow_clone()));
-                loss = loss + l2;
-            }
-        }
+        let memory = self.memory_terms(&mb, &mut stats);
         self.lap("memory terms");
-        // RND predictor (BeBold on observations, HyperX on hyper-states).
-        if let Some(rnd) = &self.rnd {
-            let valid_rows = batch.valid.reshape([rows]).nonzero().squeeze_dim(1);
-            let input = match self.agent.config().exploration {
-                ExplorationBonus::HyperX => hyper_state(&out, &batch.next_obs).map(|h| h.detach()),
-                _ => Some(batch.next_obs.reshape([rows, OBS_DIM])),
-            };
-            if let Some(x) = input {
-                let rl = rnd.loss(&x.index_select(0, &valid_rows));
-                stats.insert("losses/rnd", rl.double_value(&[]));
-                terms.push(("rnd", rl.shallow_clone()));
-                loss = loss + rl;
-            }
-        }
+        let rnd = self.rnd_terms(&mb, &mut stats);
         self.lap("RND terms");
+
+        // The loss: PPO's three terms, then every auxiliary loss the variant
+        // has, each with its coefficient.
+        let (p, ml) = (&self.cfg.ppo, &self.cfg.memory_loss);
+        let mut sum = WeightedSum::default();
+        sum.add("policy", Some(&ppo.policy), 1.0);
+        sum.add("value", Some(&ppo.value), p.value_coef);
+        sum.add("entropy", Some(&ppo.entropy), -p.entropy_coef);
+        sum.add("elbo", elbo.as_ref(), self.cfg.elbo.coef);
+        sum.add(
+            "value_prediction",
+            value_prediction.as_ref(),
+            self.cfg.value_prediction.coef,
+        );
+        sum.add(
+            "memory_retrieval",
+            memory.retrieval.as_ref(),
+            ml.retrieval_coef,
+        );
+        sum.add("hebb_l2", memory.hebb_l2.as_ref(), 1.0);
+        sum.add("rnd", rnd.as_ref(), 1.0);
+        let (loss, terms) = (sum.total(), sum.terms);
         let total = loss.double_value(&[]);
         stats.insert("losses/total", total);
         let values: Vec<(&'static str, f64)> = terms
@@ -1154,6 +936,8 @@ fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::losses::regularizers::retrieval_loss;
+    use common::model::action_log_probs;
     use common::sampler::{Sampler, SeedStream};
     use minigrid::lookup;
 
@@ -1462,31 +1246,5 @@ mod tests {
             raw > 10.0 * normalised,
             "raw {raw} vs normalised {normalised}"
         );
-    }
-
-    #[test]
-    fn decode_pairs_point_inside_their_task() {
-        let mut rng = SplitMix64::for_seed(1);
-        // Two tasks of lengths 3 and 5 in a B = 2 batch, 3 horizons, offset 1.
-        let pairs =
-            sample_pairs(&mut rng, &[3, 5], &[0, 1], 2, 4, 4, 3, 1, Device::Cpu).expect("pairs");
-        let rows = Vec::<i64>::try_from(pairs.rows.reshape([-1])).expect("rows");
-        let valid = Vec::<f32>::try_from(pairs.valid.reshape([-1])).expect("valid");
-        let latent = Vec::<i64>::try_from(&pairs.latent_rows).expect("latent");
-        assert_eq!(latent.len(), 32);
-        for (p, chunk) in rows.chunks(3).enumerate() {
-            let task = (latent[p] % 2) as usize;
-            let len = [3, 5][task];
-            for (i, &r) in chunk.iter().enumerate() {
-                assert_eq!(r as usize % 2, task, "pair {p} leaves its task");
-                let t = r as usize / 2;
-                assert!(t < len);
-                // Consecutive horizons step forward until they hit the end.
-                if i > 0 && valid[p * 3 + i] > 0.0 {
-                    assert_eq!(t, chunk[i - 1] as usize / 2 + 1);
-                }
-            }
-        }
-        assert!(valid.contains(&0.0) && valid.contains(&1.0));
     }
 }

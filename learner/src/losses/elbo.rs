@@ -5,7 +5,8 @@
 //! Zintgraf et al. 2020, https://arxiv.org/abs/1910.08348 eq. 5).
 
 use common::model::decoders::Decoders;
-use tch::{Kind, Reduction, Tensor};
+use minigrid::splitmix::SplitMix64;
+use tch::{Device, Kind, Reduction, Tensor};
 
 use super::masked_mean;
 
@@ -37,6 +38,64 @@ pub struct DecodePairs {
     pub rows: Tensor,
     /// `[P, 1 + n]` 1 where j + i lies inside the task.
     pub valid: Tensor,
+}
+
+/// Which decode pairs to draw for each task: `times` latent times ×
+/// `decode` decode times, `horizons` (1 + n) targets each, the target of
+/// horizon i at decode time + `offset` + i.
+#[derive(Clone, Copy, Debug)]
+pub struct PairSpec {
+    /// Latent times per task.
+    pub times: usize,
+    /// Decode times per latent time.
+    pub decode: usize,
+    /// Targets per pair: 1 + n.
+    pub horizons: usize,
+    /// Steps from the decode time to the first target.
+    pub offset: usize,
+}
+
+/// Decode pairs over a `[T, B]` batch of tasks with `lengths`, for the
+/// batch columns `tasks`; `None` when every chosen task is empty.
+pub fn sample_pairs(
+    rng: &mut SplitMix64,
+    lengths: &[usize],
+    tasks: &[usize],
+    b: usize,
+    spec: &PairSpec,
+    device: Device,
+) -> Option<DecodePairs> {
+    let mut latent_rows = Vec::new();
+    let mut rows = Vec::new();
+    let mut valid = Vec::new();
+    for &j in tasks {
+        let len = lengths[j];
+        if len == 0 {
+            continue;
+        }
+        for _ in 0..spec.times {
+            let t = (rng.next_u64() % len as u64) as usize;
+            for _ in 0..spec.decode {
+                let d = (rng.next_u64() % len as u64) as usize;
+                latent_rows.push((t * b + j) as i64);
+                for i in 0..spec.horizons {
+                    let u = d + spec.offset + i;
+                    rows.push((u.min(len - 1) * b + j) as i64);
+                    valid.push(if u < len { 1f32 } else { 0.0 });
+                }
+            }
+        }
+    }
+    if latent_rows.is_empty() {
+        return None;
+    }
+    let p = latent_rows.len() as i64;
+    let h = spec.horizons as i64;
+    Some(DecodePairs {
+        latent_rows: Tensor::from_slice(&latent_rows).to_device(device),
+        rows: Tensor::from_slice(&rows).reshape([p, h]).to_device(device),
+        valid: Tensor::from_slice(&valid).reshape([p, h]).to_device(device),
+    })
 }
 
 /// Flattened `[T·B, …]` views of a batch the ELBO reads.
@@ -168,5 +227,36 @@ mod tests {
         assert!((kl[0] - 0.5).abs() < 1e-6 && kl[1].abs() < 1e-6, "{kl:?}");
         let kl = Vec::<f32>::try_from(sequence_kl(&mu, &lv, true).reshape([-1])).expect("kl");
         assert!((kl[1] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn decode_pairs_point_inside_their_task() {
+        let mut rng = SplitMix64::for_seed(1);
+        // Two tasks of lengths 3 and 5 in a B = 2 batch, 3 horizons, offset 1.
+        let spec = PairSpec {
+            times: 4,
+            decode: 4,
+            horizons: 3,
+            offset: 1,
+        };
+        let pairs = sample_pairs(&mut rng, &[3, 5], &[0, 1], 2, &spec, Device::Cpu).expect("pairs");
+        let rows = Vec::<i64>::try_from(pairs.rows.reshape([-1])).expect("rows");
+        let valid = Vec::<f32>::try_from(pairs.valid.reshape([-1])).expect("valid");
+        let latent = Vec::<i64>::try_from(&pairs.latent_rows).expect("latent");
+        assert_eq!(latent.len(), 32);
+        for (p, chunk) in rows.chunks(3).enumerate() {
+            let task = (latent[p] % 2) as usize;
+            let len = [3, 5][task];
+            for (i, &r) in chunk.iter().enumerate() {
+                assert_eq!(r as usize % 2, task, "pair {p} leaves its task");
+                let t = r as usize / 2;
+                assert!(t < len);
+                // Consecutive horizons step forward until they hit the end.
+                if i > 0 && valid[p * 3 + i] > 0.0 {
+                    assert_eq!(t, chunk[i - 1] as usize / 2 + 1);
+                }
+            }
+        }
+        assert!(valid.contains(&0.0) && valid.contains(&1.0));
     }
 }
