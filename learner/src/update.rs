@@ -838,7 +838,7 @@ impl Learner {
             &out.latent_mean,
             &out.latent_logvar,
         ) {
-            if mem.hebbian() {
+            if mem.hebbian_enabled() {
                 let belief = Tensor::cat(&[mu, lv], 2);
                 let (keys, values) = tch::no_grad(|| {
                     mem.hebbian_keys_values(&pick(&batch.obs), &pick(&belief), &pick(o3))

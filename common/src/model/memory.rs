@@ -182,47 +182,69 @@ pub struct MemoryRead {
     pub token_attention: Tensor,
 }
 
-/// The memory module.
+/// The episodic memory's layers (VarStore path `episodic/`): the write
+/// key from (observation, belief), the value encoder of controller outputs,
+/// the multi-head read queries, and the read-out into a key/value token.
+#[derive(Debug)]
+pub struct Episodic {
+    state: nn::Linear,
+    key: LinearStack,
+    value: LinearStack,
+    query: LinearStack,
+    query_heads: nn::Linear,
+    aggregate: nn::Linear,
+    read_key: LinearStack,
+    read_value: LinearStack,
+}
+
+/// The Hebbian memory's layers and meta-parameters (VarStore path
+/// `hebbian/`): write key and value encoders, the read query, the read-out,
+/// the rule's rates and the running statistics of keys and values.
+#[derive(Debug)]
+pub struct Hebbian {
+    state: nn::Linear,
+    key: LinearStack,
+    value: LinearStack,
+    query: LinearStack,
+    query_out: nn::Linear,
+    aggregate: nn::Linear,
+    read_key: LinearStack,
+    read_value: LinearStack,
+    /// γ₊ meta-parameters `[K, V]`, used raw (bimrl-spec.md D17).
+    pub a: Tensor,
+    /// γ₋ meta-parameters `[V, V]`, used raw.
+    pub b: Tensor,
+    /// Running statistics of the Hebbian keys (z-normalised before C = KᵀV,
+    /// R = KᵀK and for the read query); moved only by the learner.
+    pub key_norm: RunningNorm,
+    /// Running statistics of the Hebbian values (normalised before C; the
+    /// readout is de-normalised with them).
+    pub value_norm: RunningNorm,
+}
+
+/// The attention that combines the readout tokens with the controller's
+/// previous state as query (VarStore path `combine/`).
+#[derive(Debug)]
+pub struct Combine {
+    query1: nn::Linear,
+    query2: nn::Linear,
+    q: nn::Linear,
+    k: nn::Linear,
+    v: nn::Linear,
+    out: nn::Linear,
+}
+
+/// The memory module: its three parts and the sizes they share.
 #[derive(Debug)]
 pub struct Memory {
     cfg: MemoryConfig,
     key_size: i64,
     value_size: i64,
-    // Episodic.
-    epi_state: nn::Linear,
-    epi_key: LinearStack,
-    epi_value: LinearStack,
-    epi_query: LinearStack,
-    epi_query_heads: nn::Linear,
-    epi_aggregate: nn::Linear,
-    epi_read_key: LinearStack,
-    epi_read_value: LinearStack,
-    // Hebbian.
-    hebb_state: nn::Linear,
-    hebb_key: LinearStack,
-    hebb_value: LinearStack,
-    hebb_query: LinearStack,
-    hebb_query_out: nn::Linear,
-    hebb_aggregate: nn::Linear,
-    hebb_read_key: LinearStack,
-    hebb_read_value: LinearStack,
-    /// γ₊ meta-parameters `[K, V]`, used raw (bimrl-spec.md D17).
-    pub hebb_a: Tensor,
-    /// γ₋ meta-parameters `[V, V]`, used raw.
-    pub hebb_b: Tensor,
-    /// Running statistics of the Hebbian keys (z-normalised before C = KᵀV,
-    /// R = KᵀK and for the read query); moved only by the learner.
-    pub hebb_key_norm: RunningNorm,
-    /// Running statistics of the Hebbian values (normalised before C; the
-    /// readout is de-normalised with them).
-    pub hebb_value_norm: RunningNorm,
-    // Combination.
-    combine_query1: nn::Linear,
-    combine_query2: nn::Linear,
-    combine_q: nn::Linear,
-    combine_k: nn::Linear,
-    combine_v: nn::Linear,
-    combine_out: nn::Linear,
+    episodic: Episodic,
+    /// The Hebbian part (its meta-parameters and norms are read by the
+    /// learner's regulariser and normaliser updates).
+    pub hebbian: Hebbian,
+    combine: Combine,
 }
 
 impl Memory {
@@ -239,46 +261,54 @@ impl Memory {
         Memory {
             key_size: k,
             value_size: v,
-            epi_state: linear(&epi / "state", OBS_DIM, m.state_key, 1.0),
-            epi_key: LinearStack::new(&epi / "key", &[k, hid, k, hid, k], false),
-            epi_value: LinearStack::new(&epi / "value", &[v, hid, v, hid, v], false),
-            epi_query: LinearStack::new(&epi / "query", &[k, hid, hid, k], false),
-            epi_query_heads: linear(&epi / "query_heads", k, m.read_heads * k, 1.0),
-            epi_aggregate: linear(&epi / "aggregate", m.read_heads * v, v, 1.0),
-            epi_read_key: LinearStack::new(&epi / "read_key", &[v, hid, v], false),
-            epi_read_value: LinearStack::new(&epi / "read_value", &[v, hid, v], false),
-            hebb_state: linear(&heb / "state", OBS_DIM, m.state_key, 1.0),
-            hebb_key: LinearStack::new(&heb / "key", &[k, hid, hid, k], true),
-            hebb_value: LinearStack::new(&heb / "value", &[v, hid, hid, v], true),
-            hebb_query: LinearStack::new(&heb / "query", &[k, hid, hid, k], false),
-            hebb_query_out: linear(&heb / "query_out", k, k, 1.0),
-            hebb_aggregate: linear(&heb / "aggregate", v, v, 1.0),
-            hebb_read_key: LinearStack::new(&heb / "read_key", &[v, hid, v], false),
-            hebb_read_value: LinearStack::new(&heb / "read_value", &[v, hid, v], false),
-            hebb_a: heb.set_group(super::GROUP_HEBB_META).var(
-                "meta_a",
-                &[k, v],
-                Init::Randn {
-                    mean: 0.0,
-                    stdev: 0.01,
-                },
-            ),
-            hebb_b: heb.set_group(super::GROUP_HEBB_META).var(
-                "meta_b",
-                &[v, v],
-                Init::Randn {
-                    mean: 0.0,
-                    stdev: 0.01,
-                },
-            ),
-            hebb_key_norm: RunningNorm::new(&heb / "key_norm", k),
-            hebb_value_norm: RunningNorm::new(&heb / "value_norm", v),
-            combine_query1: linear(&comb / "query1", controller_flat, controller_flat, 1.0),
-            combine_query2: linear(&comb / "query2", controller_flat, v, 1.0),
-            combine_q: linear_no_bias(&comb / "q", v, v),
-            combine_k: linear_no_bias(&comb / "k", v, v),
-            combine_v: linear_no_bias(&comb / "v", v, v),
-            combine_out: linear_no_bias(&comb / "out", v, v),
+            // Created in this order (episodic, Hebbian, combining), which
+            // fixes the initialisation draws.
+            episodic: Episodic {
+                state: linear(&epi / "state", OBS_DIM, m.state_key, 1.0),
+                key: LinearStack::new(&epi / "key", &[k, hid, k, hid, k], false),
+                value: LinearStack::new(&epi / "value", &[v, hid, v, hid, v], false),
+                query: LinearStack::new(&epi / "query", &[k, hid, hid, k], false),
+                query_heads: linear(&epi / "query_heads", k, m.read_heads * k, 1.0),
+                aggregate: linear(&epi / "aggregate", m.read_heads * v, v, 1.0),
+                read_key: LinearStack::new(&epi / "read_key", &[v, hid, v], false),
+                read_value: LinearStack::new(&epi / "read_value", &[v, hid, v], false),
+            },
+            hebbian: Hebbian {
+                state: linear(&heb / "state", OBS_DIM, m.state_key, 1.0),
+                key: LinearStack::new(&heb / "key", &[k, hid, hid, k], true),
+                value: LinearStack::new(&heb / "value", &[v, hid, hid, v], true),
+                query: LinearStack::new(&heb / "query", &[k, hid, hid, k], false),
+                query_out: linear(&heb / "query_out", k, k, 1.0),
+                aggregate: linear(&heb / "aggregate", v, v, 1.0),
+                read_key: LinearStack::new(&heb / "read_key", &[v, hid, v], false),
+                read_value: LinearStack::new(&heb / "read_value", &[v, hid, v], false),
+                a: heb.set_group(super::GROUP_HEBB_META).var(
+                    "meta_a",
+                    &[k, v],
+                    Init::Randn {
+                        mean: 0.0,
+                        stdev: 0.01,
+                    },
+                ),
+                b: heb.set_group(super::GROUP_HEBB_META).var(
+                    "meta_b",
+                    &[v, v],
+                    Init::Randn {
+                        mean: 0.0,
+                        stdev: 0.01,
+                    },
+                ),
+                key_norm: RunningNorm::new(&heb / "key_norm", k),
+                value_norm: RunningNorm::new(&heb / "value_norm", v),
+            },
+            combine: Combine {
+                query1: linear(&comb / "query1", controller_flat, controller_flat, 1.0),
+                query2: linear(&comb / "query2", controller_flat, v, 1.0),
+                q: linear_no_bias(&comb / "q", v, v),
+                k: linear_no_bias(&comb / "k", v, v),
+                v: linear_no_bias(&comb / "v", v, v),
+                out: linear_no_bias(&comb / "out", v, v),
+            },
             cfg: m,
         }
     }
@@ -287,19 +317,27 @@ impl Memory {
     /// belief `[M, 2·latent]`.
     pub fn queries(&self, obs: &Tensor, belief: &Tensor) -> MemoryQueries {
         let m = obs.size()[0];
-        let epi_in = Tensor::cat(&[self.epi_state.forward(obs), belief.shallow_clone()], 1);
-        let hebb_in = Tensor::cat(&[self.hebb_state.forward(obs), belief.shallow_clone()], 1);
+        let epi_in = Tensor::cat(
+            &[self.episodic.state.forward(obs), belief.shallow_clone()],
+            1,
+        );
+        let hebb_in = Tensor::cat(
+            &[self.hebbian.state.forward(obs), belief.shallow_clone()],
+            1,
+        );
         MemoryQueries {
-            epi_key: self.epi_key.forward(&epi_in),
+            epi_key: self.episodic.key.forward(&epi_in),
             epi_query: self
-                .epi_query_heads
-                .forward(&self.epi_query.forward(&epi_in))
+                .episodic
+                .query_heads
+                .forward(&self.episodic.query.forward(&epi_in))
                 .reshape([m, self.cfg.read_heads, self.key_size]),
-            hebb_key: self.hebb_key.forward(&hebb_in),
-            hebb_query: self.hebb_key_norm.forward(
+            hebb_key: self.hebbian.key.forward(&hebb_in),
+            hebb_query: self.hebbian.key_norm.forward(
                 &self
-                    .hebb_query_out
-                    .forward(&self.hebb_query.forward(&hebb_in))
+                    .hebbian
+                    .query_out
+                    .forward(&self.hebbian.query.forward(&hebb_in))
                     .relu(),
             ),
         }
@@ -333,10 +371,10 @@ impl Memory {
         // Unfilled slots get exactly 0; an empty memory gives all zeros.
         let attention = scores.softmax(2, Kind::Float) * &filled;
         let heads = attention.bmm(values).reshape([n, -1]);
-        let epi = self.epi_aggregate.forward(&heads);
+        let epi = self.episodic.aggregate.forward(&heads);
         let (epi_k, epi_v) = (
-            self.epi_read_key.forward(&epi),
-            self.epi_read_value.forward(&epi),
+            self.episodic.read_key.forward(&epi),
+            self.episodic.read_value.forward(&epi),
         );
         let referenced = attention.mean_dim(1, false, Kind::Float).detach();
         if in_place {
@@ -350,11 +388,12 @@ impl Memory {
         if self.cfg.hebbian {
             let raw = q.hebb_query.unsqueeze(1).bmm(&state.hebb).squeeze_dim(1);
             let agg = self
-                .hebb_aggregate
-                .forward(&self.hebb_value_norm.denormalize(&raw));
+                .hebbian
+                .aggregate
+                .forward(&self.hebbian.value_norm.denormalize(&raw));
             let written = state.hebb_written.unsqueeze(1);
-            tokens_k.push(self.hebb_read_key.forward(&agg) * &written);
-            tokens_v.push(self.hebb_read_value.forward(&agg) * &written);
+            tokens_k.push(self.hebbian.read_key.forward(&agg) * &written);
+            tokens_v.push(self.hebbian.read_value.forward(&agg) * &written);
         }
         let keys = Tensor::stack(&tokens_k, 1); // [N, S, V]
         let values = Tensor::stack(&tokens_v, 1);
@@ -376,8 +415,9 @@ impl Memory {
         values: &Tensor,
     ) -> (Tensor, Tensor) {
         let query = self
-            .combine_query2
-            .forward(&self.combine_query1.forward(controller));
+            .combine
+            .query2
+            .forward(&self.combine.query1.forward(controller));
         self.combine(&query, keys, values)
     }
 
@@ -438,10 +478,10 @@ impl Memory {
         let heads_out = Tensor::cat(&outs, 1)
             .transpose(0, 1)
             .reshape([t_len * n, heads * v]);
-        let epi = self.epi_aggregate.forward(&heads_out);
+        let epi = self.episodic.aggregate.forward(&heads_out);
         (
-            self.epi_read_key.forward(&epi),
-            self.epi_read_value.forward(&epi),
+            self.episodic.read_key.forward(&epi),
+            self.episodic.read_value.forward(&epi),
         )
     }
 
@@ -468,10 +508,10 @@ impl Memory {
             lr: self.cfg.hebb_lr,
             steps: self.cfg.hebb_steps,
         };
-        let (a, b) = (&self.hebb_a, &self.hebb_b);
+        let (a, b) = (&self.hebbian.a, &self.hebbian.b);
         // Consolidation sees z-normalised keys and values (D17).
-        let keys = self.hebb_key_norm.forward(&keys);
-        let vals = self.hebb_value_norm.forward(&vals);
+        let keys = self.hebbian.key_norm.forward(&keys);
+        let vals = self.hebbian.value_norm.forward(&vals);
         let mut w = Tensor::zeros([n, k, v], (Kind::Float, device));
         let mut written = Tensor::zeros([n], (Kind::Float, device));
         let mut raws = Vec::new();
@@ -507,11 +547,12 @@ impl Memory {
             .transpose(0, 1)
             .reshape([t_len * n, 1]);
         let agg = self
-            .hebb_aggregate
-            .forward(&self.hebb_value_norm.denormalize(&raw));
+            .hebbian
+            .aggregate
+            .forward(&self.hebbian.value_norm.denormalize(&raw));
         (
-            self.hebb_read_key.forward(&agg) * &written,
-            self.hebb_read_value.forward(&agg) * &written,
+            self.hebbian.read_key.forward(&agg) * &written,
+            self.hebbian.read_value.forward(&agg) * &written,
         )
     }
 
@@ -519,7 +560,10 @@ impl Memory {
     /// `[M, V]` (detached: values never train the controller).
     pub fn encode_values(&self, o3: &Tensor) -> (Tensor, Tensor) {
         let o3 = o3.detach();
-        (self.epi_value.forward(&o3), self.hebb_value.forward(&o3))
+        (
+            self.episodic.value.forward(&o3),
+            self.hebbian.value.forward(&o3),
+        )
     }
 
     /// The raw (unnormalised) Hebbian write keys and values of `(obs [M, 148],
@@ -531,10 +575,13 @@ impl Memory {
         belief: &Tensor,
         o3: &Tensor,
     ) -> (Tensor, Tensor) {
-        let hebb_in = Tensor::cat(&[self.hebb_state.forward(obs), belief.shallow_clone()], 1);
+        let hebb_in = Tensor::cat(
+            &[self.hebbian.state.forward(obs), belief.shallow_clone()],
+            1,
+        );
         (
-            self.hebb_key.forward(&hebb_in),
-            self.hebb_value.forward(&o3.detach()),
+            self.hebbian.key.forward(&hebb_in),
+            self.hebbian.value.forward(&o3.detach()),
         )
     }
 
@@ -542,12 +589,12 @@ impl Memory {
     /// statistics (the learner calls this between updates, never while
     /// acting or recomputing).
     pub fn update_hebbian_norms(&mut self, keys: &Tensor, values: &Tensor) {
-        self.hebb_key_norm.update(keys);
-        self.hebb_value_norm.update(values);
+        self.hebbian.key_norm.update(keys);
+        self.hebbian.value_norm.update(values);
     }
 
     /// Whether the Hebbian memory is on.
-    pub fn hebbian(&self) -> bool {
+    pub fn hebbian_enabled(&self) -> bool {
         self.cfg.hebbian
     }
 
@@ -572,8 +619,8 @@ impl Memory {
             x.reshape(shape.as_slice()).transpose(-3, -2)
         };
         (
-            split(self.combine_k.forward(keys)),
-            split(self.combine_v.forward(values)),
+            split(self.combine.k.forward(keys)),
+            split(self.combine.v.forward(values)),
         )
     }
 
@@ -587,8 +634,9 @@ impl Memory {
         values: &Tensor,
     ) -> Tensor {
         let query = self
-            .combine_query2
-            .forward(&self.combine_query1.forward(controller));
+            .combine
+            .query2
+            .forward(&self.combine.query1.forward(controller));
         self.combine_projected(&query, keys, values).0
     }
 
@@ -596,11 +644,12 @@ impl Memory {
         let n = query.size()[0];
         let heads = self.cfg.combine_heads;
         let d = self.value_size / heads;
-        let q = self.combine_q.forward(query).reshape([n, heads, 1, d]);
+        let q = self.combine.q.forward(query).reshape([n, heads, 1, d]);
         let att =
             (q.matmul(&k.transpose(2, 3)) * (1.0 / (d as f64).sqrt())).softmax(3, Kind::Float);
         let out = self
-            .combine_out
+            .combine
+            .out
             .forward(&att.matmul(v).reshape([n, self.value_size]));
         (out, att)
     }
@@ -621,8 +670,8 @@ impl Memory {
         in_place: bool,
     ) -> Tensor {
         let o3 = o3.detach();
-        let epi_value = self.epi_value.forward(&o3);
-        let hebb_value = self.hebb_value.forward(&o3);
+        let epi_value = self.episodic.value.forward(&o3);
+        let hebb_value = self.hebbian.value.forward(&o3);
         let cap = self.cfg.capacity;
         let n = o3.size()[0];
         // Slot `len` of each env; a full memory drops the entry (adds zero).
@@ -683,8 +732,9 @@ impl Memory {
             .softmax(2, Kind::Float)
             * &vis;
         let heads_out = att.bmm(values).reshape([n * q, heads * self.value_size]);
-        self.epi_read_value
-            .forward(&self.epi_aggregate.forward(&heads_out))
+        self.episodic
+            .read_value
+            .forward(&self.episodic.aggregate.forward(&heads_out))
             .reshape([n, q, self.value_size])
     }
 
@@ -727,16 +777,16 @@ impl Memory {
             return;
         }
         let chosen = self.consolidation_mask(state).unsqueeze(2); // [N, L, 1]
-        let keys = self.hebb_key_norm.forward(&state.hebb_keys) * &chosen;
-        let values = self.hebb_value_norm.forward(&state.hebb_values);
+        let keys = self.hebbian.key_norm.forward(&state.hebb_keys) * &chosen;
+        let values = self.hebbian.value_norm.forward(&state.hebb_values);
         let kt = keys.transpose(1, 2);
         let corr = kt.bmm(&values); // [N, K, V]
         let reg = kt.bmm(&keys); // [N, K, K]
         let gate = (ending * state.len.gt(0.0).to_kind(Kind::Float)).reshape([-1, 1, 1]);
         let w = hebbian_update(
             &state.hebb,
-            &self.hebb_a,
-            &self.hebb_b,
+            &self.hebbian.a,
+            &self.hebbian.b,
             &corr,
             &reg,
             &HebbianRule {
@@ -753,8 +803,11 @@ impl Memory {
     /// The episodic write key of `(obs, belief)` pairs: what newness is
     /// measured with.
     pub fn episodic_key(&self, obs: &Tensor, belief: &Tensor) -> Tensor {
-        let epi_in = Tensor::cat(&[self.epi_state.forward(obs), belief.shallow_clone()], 1);
-        self.epi_key.forward(&epi_in)
+        let epi_in = Tensor::cat(
+            &[self.episodic.state.forward(obs), belief.shallow_clone()],
+            1,
+        );
+        self.episodic.key.forward(&epi_in)
     }
 
     /// Episodic keys `[N, L, K]` and the filled mask `[N, L]` of a state.

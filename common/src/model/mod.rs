@@ -327,6 +327,8 @@ impl Model {
 
     /// `forward`; with `exclusive`, memory tensors of `state` are updated in
     /// place (only `act` does this: under no-grad, on a state it replaces).
+    /// Three phases: task inference, the BRIM levels with the memory, the
+    /// policy's outputs.
     fn forward_impl(
         &self,
         inputs: &SequenceInputs,
@@ -344,37 +346,82 @@ impl Model {
                 &owned
             }
         };
-        let m = t_len * n;
-        let obs =
-            Self::observation_vector(&inputs.images, &inputs.episode_start, &inputs.task_start)
-                .reshape([m, OBS_DIM]);
-        let prev_a = inputs.prev_actions.to_kind(Kind::Float).reshape([m, 1]);
-        let rew = inputs.rewards.to_kind(Kind::Float).reshape([m, 1]);
-        let keep_task = 1.0 - &inputs.task_start; // [T, N]
-        let task_flags = flags(&inputs.task_start);
-        let epi_end = &inputs.episode_start * &keep_task;
-        let epi_flags = flags(&epi_end);
-
-        // Task inference.
+        let steps = StepInputs::new(inputs);
         // The encoder's and every level's (s, a, r) embeddings in one go.
-        let mut sar = prep.sar.forward(&obs, &prev_a, &rew).into_iter();
-        let gi = self
-            .encoder
-            .input_gates(&sar.next().expect("encoder features"));
-        let mut h = state.encoder.shallow_clone();
-        let mut hs = Vec::with_capacity(t_len as usize);
+        let mut sar = prep
+            .sar
+            .forward(&steps.obs, &steps.prev_a, &steps.rew)
+            .into_iter();
+        let inference = self.task_inference(
+            &sar.next().expect("encoder features"),
+            inputs,
+            &steps,
+            &state.encoder,
+        );
+        let levels = self.levels(prep, sar, &inference, inputs, &steps, state, exclusive);
+        let features = self.policy.features(
+            &steps.obs,
+            &inference.task_repr,
+            levels.controller_out.as_ref(),
+        );
+        let (logits, values) = self.policy.forward(&features);
+        let seq = |x: Tensor| {
+            let last = x.size()[1];
+            x.reshape([t_len, n, last])
+        };
+        let posterior = inference.posterior.as_ref();
+        let output = SequenceOutput {
+            logits: seq(logits),
+            values: values.reshape([t_len, n]),
+            encoder_hidden: seq(inference.hidden),
+            latent_mean: posterior.map(|(mu, _)| seq(mu.shallow_clone())),
+            latent_logvar: posterior.map(|(_, lv)| seq(lv.shallow_clone())),
+            latent_sample: inference.sample.map(seq),
+            world_model_out: levels.world_model_out.map(seq),
+            value_predictor_out: levels.value_predictor_out.map(seq),
+            controller_out: levels.controller_out.map(seq),
+            memory_read: levels.memory_read.map(seq),
+            memory_events: levels.memory_events,
+            hebbian_attention: levels.hebbian_attention,
+            hebbian_consolidations: levels.hebbian_consolidations,
+        };
+        let new_state = RecurrentState {
+            encoder: inference.last,
+            world_model: levels.world_model,
+            value_predictor: levels.value_predictor,
+            controller: levels.controller,
+            memory: levels.memory,
+        };
+        (output, new_state)
+    }
+
+    /// Task inference: the encoder's GRU over the (s, a, r) gates `gi
+    /// [T·N, 3H]` from the state `h0`, the posterior, its reparameterised
+    /// sample and the detached belief, and what the policy conditions on.
+    fn task_inference(
+        &self,
+        gi_features: &Tensor,
+        inputs: &SequenceInputs,
+        steps: &StepInputs,
+        h0: &Tensor,
+    ) -> TaskInference {
+        let n = steps.n;
+        let m = steps.obs.size()[0];
+        let gi = self.encoder.input_gates(gi_features);
+        let mut h = h0.shallow_clone();
+        let mut hs = Vec::with_capacity(steps.task_flags.len());
         // Per-step views from one `split`: its backward is one concatenation,
         // where per-step `narrow`s would each materialise a full-size gradient.
         let gi_steps = gi.split(n, 0);
-        for t in 0..t_len {
-            if task_flags[t as usize] {
-                h = &h * keep_task.get(t).unsqueeze(1);
+        for (t, gi_t) in gi_steps.iter().enumerate() {
+            if steps.task_flags[t] {
+                h = &h * steps.keep_task.get(t as i64).unsqueeze(1);
             }
-            h = self.encoder.gru.step(&gi_steps[t as usize], &h);
+            h = self.encoder.gru.step(gi_t, &h);
             hs.push(h.shallow_clone());
         }
-        let encoder_hidden = Tensor::cat(&hs, 0); // [T·N, H]
-        let posterior = self.encoder.posterior(&encoder_hidden);
+        let hidden = Tensor::cat(&hs, 0); // [T·N, H]
+        let posterior = self.encoder.posterior(&hidden);
         let sample = posterior.as_ref().map(|(mu, logvar)| {
             mu + (logvar * 0.5).exp() * inputs.latent_noise.reshape([m, self.encoder.latent()])
         });
@@ -387,21 +434,40 @@ impl Model {
                 .expect("VAE models have a belief")
                 .shallow_clone(),
             // RL²'s recurrent core is trained by the policy loss itself.
-            PolicyInput::RecurrentHidden => encoder_hidden.shallow_clone(),
+            PolicyInput::RecurrentHidden => hidden.shallow_clone(),
         };
+        TaskInference {
+            hidden,
+            last: h,
+            posterior,
+            sample,
+            belief,
+            task_repr,
+        }
+    }
 
-        let mut new_state = RecurrentState {
-            encoder: h,
-            world_model: None,
-            value_predictor: None,
-            controller: None,
-            memory: None,
-        };
-
-        // The BRIM levels, all present ones fused into one cell (one set of
-        // batched ops per step for every level). Level l's top-down input is
-        // level l − 1's previous state, detached, so the levels can share one
-        // time loop; their bottom-up candidates are projected for all T here.
+    /// The BRIM levels, all present ones fused into one cell (one set of
+    /// batched ops per step for every level), with the memory read and
+    /// written inside the loop. Level l's top-down input is level l − 1's
+    /// previous state, detached, so the levels can share one time loop; their
+    /// bottom-up candidates are projected for all T here. `sar` holds the
+    /// levels' (s, a, r) embeddings, in level order.
+    #[allow(clippy::too_many_arguments)]
+    fn levels(
+        &self,
+        prep: &Prepared,
+        mut sar: impl Iterator<Item = Tensor>,
+        inference: &TaskInference,
+        inputs: &SequenceInputs,
+        steps: &StepInputs,
+        state: &RecurrentState,
+        exclusive: bool,
+    ) -> LevelOutputs {
+        let (t_len, n) = (steps.task_flags.len() as i64, steps.n);
+        let obs = &steps.obs;
+        let (keep_task, task_flags) = (&steps.keep_task, &steps.task_flags);
+        let (epi_end, epi_flags) = (&steps.epi_end, &steps.epi_flags);
+        let (sample, belief) = (&inference.sample, &inference.belief);
         let mut world_model_out = None;
         let mut value_predictor_out = None;
         let mut controller_out = None;
@@ -409,6 +475,9 @@ impl Model {
         let mut memory_events = None;
         let mut hebbian_attention = None;
         let mut hebbian_consolidations = None;
+        // The levels' states after the last step.
+        let (mut world_model, mut value_predictor) = (None, None);
+        let (mut controller_state, mut memory_state) = (None, None);
         if let (Some(controller), Some(fused), Some(ckv)) =
             (&self.controller, &prep.fused, &prep.controller)
         {
@@ -446,16 +515,16 @@ impl Model {
             .map(Tensor::shallow_clone)
             .collect();
             let h0 = Tensor::cat(&h_levels, 0);
-            let queries = self.memory.as_ref().map(|mem| mem.queries(&obs, belief));
+            let queries = self.memory.as_ref().map(|mem| mem.queries(obs, belief));
             let cx = StepContext {
                 fused,
                 controller,
                 x_kv: &Tensor::stack(&x_kv, 0),
                 read_w: ckv.read_w.as_ref(),
-                keep_task: &keep_task,
-                task_flags: &task_flags,
-                epi_flags: &epi_flags,
-                epi_end: &epi_end,
+                keep_task,
+                task_flags,
+                epi_flags,
+                epi_end,
                 n,
             };
             let mem_state = state.memory.as_ref().map(memory::MemoryState::shallow);
@@ -465,7 +534,7 @@ impl Model {
             // pass reads the memory for all steps in a few batched calls.
             let fresh = task_flags.first().copied().unwrap_or(false)
                 && inputs.task_start.get(0).min().double_value(&[]) == 1.0;
-            let graph = gi.requires_grad();
+            let graph = inference.hidden.requires_grad();
             let two_pass = !exclusive && graph && fresh && self.memory.is_some();
             let pass = match (&self.memory, &queries) {
                 (Some(mem), Some(q)) if two_pass => {
@@ -517,15 +586,15 @@ impl Model {
             let mut outs = self.level_outputs(&cx, &pass);
             let mut level_state = pass.h.split(units, 0).into_iter();
             if self.world_model.is_some() {
-                new_state.world_model = level_state.next();
+                world_model = level_state.next();
                 world_model_out = Some(outs.remove(0));
             }
             if self.value_predictor.is_some() {
-                new_state.value_predictor = level_state.next();
+                value_predictor = level_state.next();
                 value_predictor_out = Some(outs.remove(0));
             }
-            new_state.controller = level_state.next();
-            new_state.memory = pass.memory;
+            controller_state = level_state.next();
+            memory_state = pass.memory;
             controller_out = Some(outs.remove(0));
             if let (Some(q), Some(values)) = (&queries, pass.values) {
                 let k = q.epi_key.size()[1];
@@ -542,30 +611,19 @@ impl Model {
             hebbian_consolidations = pass.consolidations;
         }
 
-        let features = self
-            .policy
-            .features(&obs, &task_repr, controller_out.as_ref());
-        let (logits, values) = self.policy.forward(&features);
-        let seq = |x: Tensor| {
-            let last = x.size()[1];
-            x.reshape([t_len, n, last])
-        };
-        let output = SequenceOutput {
-            logits: seq(logits),
-            values: values.reshape([t_len, n]),
-            encoder_hidden: seq(encoder_hidden),
-            latent_mean: posterior.as_ref().map(|(mu, _)| seq(mu.shallow_clone())),
-            latent_logvar: posterior.as_ref().map(|(_, lv)| seq(lv.shallow_clone())),
-            latent_sample: sample.map(seq),
-            world_model_out: world_model_out.map(seq),
-            value_predictor_out: value_predictor_out.map(seq),
-            controller_out: controller_out.map(seq),
-            memory_read: memory_read.map(seq),
+        LevelOutputs {
+            world_model_out,
+            value_predictor_out,
+            controller_out,
+            memory_read,
             memory_events,
             hebbian_attention,
             hebbian_consolidations,
-        };
-        (output, new_state)
+            world_model,
+            value_predictor,
+            controller: controller_state,
+            memory: memory_state,
+        }
     }
 
     /// Every fused level over all steps. Per step: task resets, then (with
@@ -632,11 +690,11 @@ impl Model {
                 (Some(mem), Some(ms), Some(q), _) => {
                     if cx.epi_flags[ti] {
                         let ending = cx.epi_end.get(t);
-                        if record && mem.hebbian() {
+                        if record && mem.hebbian_enabled() {
                             events.push(recorded_consolidation(mem, ms, &ending, t, t_len as i64));
                         }
                         mem.consolidate(ms, &ending);
-                        if diagnose && mem.hebbian() {
+                        if diagnose && mem.hebbian_enabled() {
                             let dims = [1i64, 2];
                             consolidations.push(Tensor::stack(
                                 &[
@@ -665,7 +723,7 @@ impl Model {
                         ms.reset_task(&cx.keep_task.get(t));
                     }
                     let r = mem.read(ms, &q[ti], &h3, in_place);
-                    if diagnose && mem.hebbian() {
+                    if diagnose && mem.hebbian_enabled() {
                         // [N, heads, 1, S] → mean weight on the Hebbian token [N].
                         hebb_attention.push(r.token_attention.select(3, 1).mean_dim(
                             [1i64, 2].as_slice(),
@@ -753,7 +811,7 @@ impl Model {
         let (epi_values, hebb_values) = mem.encode_values(&o3_fixed);
         let episode = episode_start.cumsum(0, Kind::Float).transpose(0, 1); // [N, T]
         let (ek, ev) = mem.episodic_tokens(q, &epi_values, &episode, t_len, n);
-        let (keys, values) = if mem.hebbian() {
+        let (keys, values) = if mem.hebbian_enabled() {
             let (hk, hv) = mem.hebbian_tokens(q, &hebb_values, &first.events, t_len, n);
             let steps = |a: &Tensor, b: &Tensor| {
                 Tensor::stack(&[a.reshape([t_len, n, -1]), b.reshape([t_len, n, -1])], 2)
@@ -876,6 +934,75 @@ struct StepContext<'a> {
     epi_flags: &'a [bool],
     epi_end: &'a Tensor,
     n: i64,
+}
+
+/// A sequence's inputs as the phases of a forward pass read them.
+struct StepInputs {
+    n: i64,
+    /// `[T·N, 148]` observation vectors.
+    obs: Tensor,
+    /// `[T·N, 1]` previous actions and rewards as floats.
+    prev_a: Tensor,
+    rew: Tensor,
+    /// `[T, N]` 0 where a task starts; per-step flags: any task start.
+    keep_task: Tensor,
+    task_flags: Vec<bool>,
+    /// `[T, N]` 1 where an episode starts inside a task; per-step flags.
+    epi_end: Tensor,
+    epi_flags: Vec<bool>,
+}
+
+impl StepInputs {
+    fn new(inputs: &SequenceInputs) -> StepInputs {
+        let size = inputs.images.size();
+        let (t_len, n) = (size[0], size[1]);
+        let m = t_len * n;
+        let obs =
+            Model::observation_vector(&inputs.images, &inputs.episode_start, &inputs.task_start)
+                .reshape([m, OBS_DIM]);
+        let keep_task = 1.0 - &inputs.task_start;
+        let epi_end = &inputs.episode_start * &keep_task;
+        StepInputs {
+            n,
+            obs,
+            prev_a: inputs.prev_actions.to_kind(Kind::Float).reshape([m, 1]),
+            rew: inputs.rewards.to_kind(Kind::Float).reshape([m, 1]),
+            task_flags: flags(&inputs.task_start),
+            epi_flags: flags(&epi_end),
+            keep_task,
+            epi_end,
+        }
+    }
+}
+
+/// What task inference produces for the levels and the policy.
+struct TaskInference {
+    /// `[T·N, H]` encoder states after each step, and after the last `[N, H]`.
+    hidden: Tensor,
+    last: Tensor,
+    /// `(μ, log σ²)` `[T·N, latent]` each (VAE models).
+    posterior: Option<(Tensor, Tensor)>,
+    /// The reparameterised sample (VAE models).
+    sample: Option<Tensor>,
+    /// The detached `μ ‖ log σ²` (VAE models).
+    belief: Option<Tensor>,
+    /// What the policy conditions on: the belief, or RL²'s hidden state.
+    task_repr: Tensor,
+}
+
+/// The levels' outputs `[T·N, out]` and states after the last step.
+struct LevelOutputs {
+    world_model_out: Option<Tensor>,
+    value_predictor_out: Option<Tensor>,
+    controller_out: Option<Tensor>,
+    memory_read: Option<Tensor>,
+    memory_events: Option<MemoryEvents>,
+    hebbian_attention: Option<Tensor>,
+    hebbian_consolidations: Option<Tensor>,
+    world_model: Option<Tensor>,
+    value_predictor: Option<Tensor>,
+    controller: Option<Tensor>,
+    memory: Option<memory::MemoryState>,
 }
 
 /// How the levels loop gets the controller's memory readouts.

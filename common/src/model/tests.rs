@@ -462,7 +462,7 @@ fn consolidation_uses_the_raw_meta_parameters_and_normalised_keys_and_values() {
     let mem = agent.model.memory.as_ref().expect("memory");
     // Signed meta-parameters: exp(·) or any positivity map would change W.
     tch::no_grad(|| {
-        let (mut a, mut b) = (mem.hebb_a.shallow_clone(), mem.hebb_b.shallow_clone());
+        let (mut a, mut b) = (mem.hebbian.a.shallow_clone(), mem.hebbian.b.shallow_clone());
         a.copy_(&((pattern(48, 16, 0.3) - 0.5) * 0.6));
         b.copy_(&((pattern(16, 16, 0.4) - 0.5) * 0.6));
     });
@@ -484,8 +484,8 @@ fn consolidation_uses_the_raw_meta_parameters_and_normalised_keys_and_values() {
     let values = z(&state.hebb_values, &fit_v);
     let want = hebbian_update(
         &state.hebb,
-        &mem.hebb_a.detach(),
-        &mem.hebb_b.detach(),
+        &mem.hebbian.a.detach(),
+        &mem.hebbian.b.detach(),
         &keys.transpose(1, 2).bmm(&values),
         &keys.transpose(1, 2).bmm(&keys),
         &HebbianRule {

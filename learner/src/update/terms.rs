@@ -283,8 +283,8 @@ impl Learner {
             stats.insert("losses/memory_retrieval", rl.double_value(&[]));
             terms.retrieval = Some(rl);
         }
-        if ml.hebb_l2 > 0.0 && mem.hebbian() {
-            let l2 = hebbian_l2(&mem.hebb_a, &mem.hebb_b, ml.hebb_l2);
+        if ml.hebb_l2 > 0.0 && mem.hebbian_enabled() {
+            let l2 = hebbian_l2(&mem.hebbian.a, &mem.hebbian.b, ml.hebb_l2);
             stats.insert("losses/hebb_l2", l2.double_value(&[]));
             terms.hebb_l2 = Some(l2);
         }
