@@ -234,6 +234,12 @@ pub struct Combine {
     out: nn::Linear,
 }
 
+/// What a part's write key and read query see: its projection `state` of the
+/// observation `[M, 148]` beside the detached belief `[M, 2·latent]`.
+fn key_input(state: &nn::Linear, obs: &Tensor, belief: &Tensor) -> Tensor {
+    Tensor::cat(&[state.forward(obs), belief.shallow_clone()], 1)
+}
+
 /// The memory module: its three parts and the sizes they share.
 #[derive(Debug)]
 pub struct Memory {
@@ -317,14 +323,8 @@ impl Memory {
     /// belief `[M, 2·latent]`.
     pub fn queries(&self, obs: &Tensor, belief: &Tensor) -> MemoryQueries {
         let m = obs.size()[0];
-        let epi_in = Tensor::cat(
-            &[self.episodic.state.forward(obs), belief.shallow_clone()],
-            1,
-        );
-        let hebb_in = Tensor::cat(
-            &[self.hebbian.state.forward(obs), belief.shallow_clone()],
-            1,
-        );
+        let epi_in = key_input(&self.episodic.state, obs, belief);
+        let hebb_in = key_input(&self.hebbian.state, obs, belief);
         MemoryQueries {
             epi_key: self.episodic.key.forward(&epi_in),
             epi_query: self
@@ -414,11 +414,8 @@ impl Memory {
         keys: &Tensor,
         values: &Tensor,
     ) -> (Tensor, Tensor) {
-        let query = self
-            .combine
-            .query2
-            .forward(&self.combine.query1.forward(controller));
-        self.combine(&query, keys, values)
+        let (k, v) = self.combine_heads(keys, values);
+        self.combine_projected(&self.combine_query(controller), &k, &v)
     }
 
     /// Episodic readout tokens of every step of a sequence at once: each
@@ -575,10 +572,7 @@ impl Memory {
         belief: &Tensor,
         o3: &Tensor,
     ) -> (Tensor, Tensor) {
-        let hebb_in = Tensor::cat(
-            &[self.hebbian.state.forward(obs), belief.shallow_clone()],
-            1,
-        );
+        let hebb_in = key_input(&self.hebbian.state, obs, belief);
         (
             self.hebbian.key.forward(&hebb_in),
             self.hebbian.value.forward(&o3.detach()),
@@ -596,13 +590,6 @@ impl Memory {
     /// Whether the Hebbian memory is on.
     pub fn hebbian_enabled(&self) -> bool {
         self.cfg.hebbian
-    }
-
-    /// Multi-head attention of one query `[N, V]` over `S` tokens `[N, S, V]`:
-    /// the output and the attention `[N, heads, 1, S]`.
-    fn combine(&self, query: &Tensor, keys: &Tensor, values: &Tensor) -> (Tensor, Tensor) {
-        let (k, v) = self.combine_heads(keys, values);
-        self.combine_projected(query, &k, &v)
     }
 
     /// The combining attention's per-head keys and values of readout tokens
@@ -633,13 +620,21 @@ impl Memory {
         keys: &Tensor,
         values: &Tensor,
     ) -> Tensor {
-        let query = self
-            .combine
-            .query2
-            .forward(&self.combine.query1.forward(controller));
-        self.combine_projected(&query, keys, values).0
+        self.combine_projected(&self.combine_query(controller), keys, values)
+            .0
     }
 
+    /// The combining attention's query `[N, V]` from the controller's
+    /// previous state, flattened `[N, U·H]`.
+    fn combine_query(&self, controller: &Tensor) -> Tensor {
+        self.combine
+            .query2
+            .forward(&self.combine.query1.forward(controller))
+    }
+
+    /// Multi-head attention of one query `[N, V]` over per-head token keys
+    /// and values `[N, heads, S, d]`: the output and the attention
+    /// `[N, heads, 1, S]`.
     fn combine_projected(&self, query: &Tensor, k: &Tensor, v: &Tensor) -> (Tensor, Tensor) {
         let n = query.size()[0];
         let heads = self.cfg.combine_heads;
@@ -803,10 +798,7 @@ impl Memory {
     /// The episodic write key of `(obs, belief)` pairs: what newness is
     /// measured with.
     pub fn episodic_key(&self, obs: &Tensor, belief: &Tensor) -> Tensor {
-        let epi_in = Tensor::cat(
-            &[self.episodic.state.forward(obs), belief.shallow_clone()],
-            1,
-        );
+        let epi_in = key_input(&self.episodic.state, obs, belief);
         self.episodic.key.forward(&epi_in)
     }
 

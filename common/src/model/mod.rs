@@ -468,161 +468,145 @@ impl Model {
         let (keep_task, task_flags) = (&steps.keep_task, &steps.task_flags);
         let (epi_end, epi_flags) = (&steps.epi_end, &steps.epi_flags);
         let (sample, belief) = (&inference.sample, &inference.belief);
-        let mut world_model_out = None;
-        let mut value_predictor_out = None;
-        let mut controller_out = None;
-        let mut memory_read = None;
-        let mut memory_events = None;
-        let mut hebbian_attention = None;
-        let mut hebbian_consolidations = None;
-        // The levels' states after the last step.
-        let (mut world_model, mut value_predictor) = (None, None);
-        let (mut controller_state, mut memory_state) = (None, None);
-        if let (Some(controller), Some(fused), Some(ckv)) =
+        let (Some(controller), Some(fused), Some(ckv)) =
             (&self.controller, &prep.fused, &prep.controller)
-        {
-            let belief = belief.as_ref().expect("BRIM models are VAEs");
-            let mut x_kv = Vec::with_capacity(3);
-            if let Some(level) = &self.world_model {
-                let z = sample.as_ref().expect("BRIM models are VAEs").detach();
-                let emb = level
-                    .embedding
-                    .from_sar(&sar.next().expect("level features"));
-                let x1 = Tensor::cat(&[emb, z], 1);
-                x_kv.push(level.cell.project_kv(&x1));
-            }
-            if let Some(level) = &self.value_predictor {
-                let emb = level
-                    .embedding
-                    .from_sar(&sar.next().expect("level features"));
-                let x1 = Tensor::cat(&[emb, belief.shallow_clone()], 1);
-                x_kv.push(level.cell.project_kv(&x1));
-            }
-            // The controller's input is base ‖ memory readout; the readout
-            // part of its key/value map is applied per step.
-            let emb = controller
+        else {
+            return LevelOutputs::default();
+        };
+        let belief = belief.as_ref().expect("BRIM models are VAEs");
+        let mut x_kv = Vec::with_capacity(3);
+        if let Some(level) = &self.world_model {
+            let z = sample.as_ref().expect("BRIM models are VAEs").detach();
+            let emb = level
                 .embedding
-                .from_sar(&sar.next().expect("controller features"));
-            let base = Tensor::cat(&[emb, belief.shallow_clone()], 1); // [T·N, in − mem]
-            x_kv.push(base.linear::<Tensor>(&ckv.base_w, None));
-            let h_levels: Vec<Tensor> = [
-                &state.world_model,
-                &state.value_predictor,
-                &state.controller,
-            ]
-            .into_iter()
-            .flatten()
-            .map(Tensor::shallow_clone)
-            .collect();
-            let h0 = Tensor::cat(&h_levels, 0);
-            let queries = self.memory.as_ref().map(|mem| mem.queries(obs, belief));
-            let cx = StepContext {
-                fused,
-                controller,
-                x_kv: &Tensor::stack(&x_kv, 0),
-                read_w: ckv.read_w.as_ref(),
-                keep_task,
-                task_flags,
-                epi_flags,
-                epi_end,
-                n,
-            };
-            let mem_state = state.memory.as_ref().map(memory::MemoryState::shallow);
-            // A learner recompute from a task start takes the two-pass route:
-            // the memory's contents depend on past controller outputs only
-            // through `detach`, so one no-grad pass fixes them and a second
-            // pass reads the memory for all steps in a few batched calls.
-            let fresh = task_flags.first().copied().unwrap_or(false)
-                && inputs.task_start.get(0).min().double_value(&[]) == 1.0;
-            let graph = inference.hidden.requires_grad();
-            let two_pass = !exclusive && graph && fresh && self.memory.is_some();
-            let pass = match (&self.memory, &queries) {
-                (Some(mem), Some(q)) if two_pass => {
-                    // No graph is built in the first pass, so nothing holds the
-                    // memory's tensors for a backward: its writes go in place,
-                    // into a copy of the starting state.
-                    let first = tch::no_grad(|| {
-                        let live = LiveMemory {
-                            queries: q,
-                            state: mem_state.as_ref().map(memory::MemoryState::deep_copy),
-                            in_place: true,
-                            record: true,
-                            diagnose: false,
-                        };
-                        self.levels_loop(&cx, &h0, LoopMemory::Live(live))
-                    });
-                    let tokens =
-                        self.memory_tokens(mem, q, &first, &inputs.episode_start, t_len, n);
-                    let second = self.levels_loop(&cx, &h0, LoopMemory::Tokens(tokens));
-                    LevelsPass {
-                        h: first.h.shallow_clone(),
-                        values: first.values.as_ref().map(Tensor::shallow_clone),
-                        memory: first.memory.as_ref().map(memory::MemoryState::shallow),
-                        ..second
-                    }
-                }
-                (Some(_), Some(q)) => {
-                    // Acting owns its state; any other pass without a graph
-                    // (the learner's current-weights pass) writes in place
-                    // into a copy. Memory diagnostics only outside acting:
-                    // acting and recomputing never pay for them.
-                    let in_place = exclusive || !graph;
-                    let state = match (&mem_state, exclusive) {
-                        (Some(ms), false) if in_place => Some(ms.deep_copy()),
-                        _ => mem_state,
-                    };
+                .from_sar(&sar.next().expect("level features"));
+            let x1 = Tensor::cat(&[emb, z], 1);
+            x_kv.push(level.cell.project_kv(&x1));
+        }
+        if let Some(level) = &self.value_predictor {
+            let emb = level
+                .embedding
+                .from_sar(&sar.next().expect("level features"));
+            let x1 = Tensor::cat(&[emb, belief.shallow_clone()], 1);
+            x_kv.push(level.cell.project_kv(&x1));
+        }
+        // The controller's input is base ‖ memory readout; the readout
+        // part of its key/value map is applied per step.
+        let emb = controller
+            .embedding
+            .from_sar(&sar.next().expect("controller features"));
+        let base = Tensor::cat(&[emb, belief.shallow_clone()], 1); // [T·N, in − mem]
+        x_kv.push(base.linear::<Tensor>(&ckv.base_w, None));
+        let h_levels: Vec<Tensor> = [
+            &state.world_model,
+            &state.value_predictor,
+            &state.controller,
+        ]
+        .into_iter()
+        .flatten()
+        .map(Tensor::shallow_clone)
+        .collect();
+        let h0 = Tensor::cat(&h_levels, 0);
+        let queries = self.memory.as_ref().map(|mem| mem.queries(obs, belief));
+        let cx = StepContext {
+            fused,
+            controller,
+            x_kv: &Tensor::stack(&x_kv, 0),
+            read_w: ckv.read_w.as_ref(),
+            keep_task,
+            task_flags,
+            epi_flags,
+            epi_end,
+            n,
+        };
+        let mem_state = state.memory.as_ref().map(memory::MemoryState::shallow);
+        // A learner recompute from a task start takes the two-pass route:
+        // the memory's contents depend on past controller outputs only
+        // through `detach`, so one no-grad pass fixes them and a second
+        // pass reads the memory for all steps in a few batched calls.
+        let fresh = task_flags.first().copied().unwrap_or(false)
+            && inputs.task_start.get(0).min().double_value(&[]) == 1.0;
+        let graph = inference.hidden.requires_grad();
+        let two_pass = !exclusive && graph && fresh && self.memory.is_some();
+        let pass = match (&self.memory, &queries) {
+            (Some(mem), Some(q)) if two_pass => {
+                // No graph is built in the first pass, so nothing holds the
+                // memory's tensors for a backward: its writes go in place,
+                // into a copy of the starting state.
+                let first = tch::no_grad(|| {
                     let live = LiveMemory {
                         queries: q,
-                        state,
-                        in_place,
-                        record: false,
-                        diagnose: !exclusive,
+                        state: mem_state.as_ref().map(memory::MemoryState::deep_copy),
+                        in_place: true,
+                        record: true,
+                        diagnose: false,
                     };
                     self.levels_loop(&cx, &h0, LoopMemory::Live(live))
-                }
-                _ => self.levels_loop(&cx, &h0, LoopMemory::None),
-            };
-            let units = controller.cell.units();
-            let mut outs = self.level_outputs(&cx, &pass);
-            let mut level_state = pass.h.split(units, 0).into_iter();
-            if self.world_model.is_some() {
-                world_model = level_state.next();
-                world_model_out = Some(outs.remove(0));
-            }
-            if self.value_predictor.is_some() {
-                value_predictor = level_state.next();
-                value_predictor_out = Some(outs.remove(0));
-            }
-            controller_state = level_state.next();
-            memory_state = pass.memory;
-            controller_out = Some(outs.remove(0));
-            if let (Some(q), Some(values)) = (&queries, pass.values) {
-                let k = q.epi_key.size()[1];
-                memory_events = Some(MemoryEvents {
-                    keys: q.epi_key.reshape([t_len, n, k]),
-                    queries: q.epi_query.reshape([t_len, n, -1, k]),
-                    values: values.reshape([t_len, n, -1]),
                 });
+                let tokens = self.memory_tokens(mem, q, &first, &inputs.episode_start, t_len, n);
+                let second = self.levels_loop(&cx, &h0, LoopMemory::Tokens(tokens));
+                LevelsPass {
+                    h: first.h.shallow_clone(),
+                    values: first.values.as_ref().map(Tensor::shallow_clone),
+                    memory: first.memory.as_ref().map(memory::MemoryState::shallow),
+                    ..second
+                }
             }
-            if !pass.reads.is_empty() {
-                memory_read = Some(Tensor::cat(&pass.reads, 0));
+            (Some(_), Some(q)) => {
+                // Acting owns its state; any other pass without a graph
+                // (the learner's current-weights pass) writes in place
+                // into a copy. Memory diagnostics only outside acting:
+                // acting and recomputing never pay for them.
+                let in_place = exclusive || !graph;
+                let state = match (&mem_state, exclusive) {
+                    (Some(ms), false) if in_place => Some(ms.deep_copy()),
+                    _ => mem_state,
+                };
+                let live = LiveMemory {
+                    queries: q,
+                    state,
+                    in_place,
+                    record: false,
+                    diagnose: !exclusive,
+                };
+                self.levels_loop(&cx, &h0, LoopMemory::Live(live))
             }
-            hebbian_attention = pass.hebb_attention;
-            hebbian_consolidations = pass.consolidations;
-        }
-
+            _ => self.levels_loop(&cx, &h0, LoopMemory::None),
+        };
+        let units = controller.cell.units();
+        // Outputs and states come in level order; absent levels have none.
+        let mut outs = self.level_outputs(&cx, &pass).into_iter();
+        let mut states = pass.h.split(units, 0).into_iter();
+        let mut next_level = |present: bool| {
+            if present {
+                (states.next(), outs.next())
+            } else {
+                (None, None)
+            }
+        };
+        let (world_model, world_model_out) = next_level(self.world_model.is_some());
+        let (value_predictor, value_predictor_out) = next_level(self.value_predictor.is_some());
+        let (controller_state, controller_out) = next_level(true);
+        let memory_events = queries.as_ref().zip(pass.values).map(|(q, values)| {
+            let k = q.epi_key.size()[1];
+            MemoryEvents {
+                keys: q.epi_key.reshape([t_len, n, k]),
+                queries: q.epi_query.reshape([t_len, n, -1, k]),
+                values: values.reshape([t_len, n, -1]),
+            }
+        });
         LevelOutputs {
             world_model_out,
             value_predictor_out,
             controller_out,
-            memory_read,
+            memory_read: (!pass.reads.is_empty()).then(|| Tensor::cat(&pass.reads, 0)),
             memory_events,
-            hebbian_attention,
-            hebbian_consolidations,
+            hebbian_attention: pass.hebb_attention,
+            hebbian_consolidations: pass.consolidations,
             world_model,
             value_predictor,
             controller: controller_state,
-            memory: memory_state,
+            memory: pass.memory,
         }
     }
 
@@ -990,7 +974,9 @@ struct TaskInference {
     task_repr: Tensor,
 }
 
-/// The levels' outputs `[T·N, out]` and states after the last step.
+/// The levels' outputs `[T·N, out]` and states after the last step (all
+/// absent for a model without BRIM levels).
+#[derive(Default)]
 struct LevelOutputs {
     world_model_out: Option<Tensor>,
     value_predictor_out: Option<Tensor>,

@@ -9,7 +9,7 @@
 
 use std::collections::BTreeMap;
 
-use common::model::{ExplorationBonus, SequenceOutput, OBS_DIM};
+use common::model::{action_log_probs, policy_entropy, ExplorationBonus, SequenceOutput, OBS_DIM};
 use common::rollout::TaskTrajectory;
 use minigrid::splitmix::SplitMix64;
 use tch::{Kind, Tensor};
@@ -108,8 +108,8 @@ impl Learner {
     pub(super) fn ppo_terms(&self, mb: &Minibatch, stats: &mut TermStats) -> PpoTerms {
         let p = &self.cfg.ppo;
         let out = &mb.out;
-        let logp = common::model::action_log_probs(&out.logits, &mb.batch.actions);
-        let entropy = masked_mean(&common::model::policy_entropy(&out.logits), &mb.policy_mask);
+        let logp = action_log_probs(&out.logits, &mb.batch.actions);
+        let entropy = masked_mean(&policy_entropy(&out.logits), &mb.policy_mask);
         let adv = if p.normalize_advantages {
             normalize(&mb.advantages, &mb.policy_mask)
         } else {
