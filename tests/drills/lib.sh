@@ -11,6 +11,8 @@
 #                          a learner config that updates every few seconds
 #                          on 2 cores (MiniGrid-Empty-5x5-v0, 4 envs per
 #                          actor, no evaluation to speak of, endless budget)
+#   scrape PORT            the Prometheus text of 127.0.0.1:PORT/metrics
+#                          (empty when it does not answer within 2 s)
 #   pick NAME              the first sample of metric NAME in the Prometheus
 #                          text on stdin, as an integer
 #   wait_until SECS WHAT CMD...
@@ -62,6 +64,7 @@ tasks = 1
 EOF
 }
 
+scrape() { curl -fsS --max-time 2 "http://127.0.0.1:$1/metrics" 2>/dev/null || true; }
 pick() { awk -v m="$1" '$1 == m && !seen { printf "%d\n", $2; seen = 1 }'; }
 
 wait_until() {

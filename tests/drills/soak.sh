@@ -72,7 +72,7 @@ start_learner() {  # start_learner [--resume]
         --run-dir "$run" --checkpoint-every 20 "$@" >>"$work/learner.log" 2>&1 &
     learner_pid=$!
 }
-metrics() { curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null || true; }
+metrics() { scrape "$mport"; }
 metric() { metrics | pick "$1"; }
 start_actor() {  # start_actor K
     "$bin/actor" --learner-addr "http://127.0.0.1:$port" --num-envs 4 \
@@ -112,9 +112,8 @@ while true; do
         rss=$(awk '/^VmRSS/ { print $2 }' "/proc/$learner_pid/status" 2>/dev/null || echo "")
         fds=$(find "/proc/$learner_pid/fd" -mindepth 1 -maxdepth 1 2>/dev/null | wc -l)
         m=$(metrics)
-        get() { awk -v m="$1" '$1 == m && !seen { printf "%d", $2; seen = 1 }' <<<"$m"; }
-        v=$(get bimrl_policy_version)
-        echo "$now,$learner_pid,$rss,$fds,$(get bimrl_frames_total),$v,$(get bimrl_actors_connected)" >>"$series"
+        v=$(pick bimrl_policy_version <<<"$m")
+        echo "$now,$learner_pid,$rss,$fds,$(pick bimrl_frames_total <<<"$m"),$v,$(pick bimrl_actors_connected <<<"$m")" >>"$series"
         if [[ -n $v ]]; then
             ((v >= last_version)) || fail "policy version went down: $last_version -> $v"
             last_version=$v
@@ -175,8 +174,8 @@ done
 # One scrape for both, so they describe the same update (one may be under
 # way: the rows of later updates are left out of the comparison).
 final_scrape=$(metrics)
-frames_total=$(awk '$1 == "bimrl_frames_total" { printf "%d", $2; exit }' <<<"$final_scrape")
-updates_total=$(awk '$1 == "bimrl_policy_version" { printf "%d", $2; exit }' <<<"$final_scrape")
+frames_total=$(pick bimrl_frames_total <<<"$final_scrape")
+updates_total=$(pick bimrl_policy_version <<<"$final_scrape")
 kill -TERM "$learner_pid"
 wait "$learner_pid" || fail "the learner exited $? at the end"
 learner_pid=""

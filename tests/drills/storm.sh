@@ -50,7 +50,7 @@ BIMRL_AUTH_TOKEN=$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')
 "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
     --run-dir "$work/run" --checkpoint-every 0 --max-actors "$max_actors" >"$work/learner.log" 2>&1 &
 learner_pid=$!
-metric() { { curl -fsS --max-time 2 "http://127.0.0.1:$mport/metrics" 2>/dev/null || true; } | pick "$1"; }
+metric() { scrape "$mport" | pick "$1"; }
 rss_mb() { awk '/^VmRSS/ { printf "%d", $2 / 1024 }' "/proc/$learner_pid/status"; }
 start_actor() {  # start_actor ID
     "$bin/actor" --learner-addr "http://127.0.0.1:$port" --num-envs 1 \
