@@ -7,11 +7,18 @@
 # learner's RSS and open file descriptors are sampled with its metrics.
 #
 # Pass:
-#   - RSS growth after warm-up < 5% (in the resumed learner: the peak of the
-#     samples in the last 15% of the run against the peak of the 15% after
-#     its warm-up, the first quarter of its life but at least 120 s: a fresh
-#     learner's RSS swings by ~15% between updates for its first ~2 minutes,
-#     until glibc's dynamic mmap threshold has risen, then holds still);
+#   - RSS growth after warm-up < 5% (in the resumed learner: the floor, the
+#     lowest sample, of the last 15% of the run against the floor of the 15%
+#     after its warm-up, the first quarter of its life but at least 120 s).
+#     The learner runs with glibc's mmap threshold pinned at its initial
+#     128 KiB (MALLOC_MMAP_THRESHOLD_, which also stops the dynamic trim
+#     threshold), so a freed tensor's pages go back to the system and the
+#     RSS between updates is the memory still live: a leak raises that
+#     floor. With the dynamic threshold (the default) a fresh learner's RSS
+#     swings ~15% between updates while the threshold rises and then climbs
+#     in steps to a high-water mark for ~10 minutes (the 30-minute soak),
+#     which no short run can tell from a leak; peaks are no measure either,
+#     as a sample taken during an update holds its graph (+100-120 MiB);
 #   - descriptors flat (the last 15%'s maximum at most 3 above the maximum of
 #     the window after warm-up: one in-flight reconnect per actor);
 #   - no panic in any log; policy versions never go down (also across the
@@ -68,7 +75,7 @@ port=$(free_port)
 mport=$(free_port)
 run=$work/run
 start_learner() {  # start_learner [--resume]
-    "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
+    MALLOC_MMAP_THRESHOLD_=131072 "$bin/learner" --port "$port" --metrics-port "$mport" --config "$work/config.toml" \
         --run-dir "$run" --checkpoint-every 20 "$@" >>"$work/learner.log" 2>&1 &
     learner_pid=$!
 }
@@ -196,8 +203,10 @@ base = [r for r in after if warm <= int(r["t_s"]) < warm + win]
 last = [r for r in after if int(r["t_s"]) >= max(total - win, warm + win)]
 if not base or not last:
     sys.exit(f"too few samples: {len(base)} after warm-up, {len(last)} at the end")
-rss0 = max(int(r["rss_kb"]) for r in base)
-rss1 = max(int(r["rss_kb"]) for r in last)
+rss0 = min(int(r["rss_kb"]) for r in base)
+rss1 = min(int(r["rss_kb"]) for r in last)
+peak0 = max(int(r["rss_kb"]) for r in base)
+peak1 = max(int(r["rss_kb"]) for r in last)
 fd0 = max(int(r["fds"]) for r in base)
 fd1 = max(int(r["fds"]) for r in last)
 growth = rss1 / rss0 - 1
@@ -210,7 +219,7 @@ ledger_frames = sum(int(t["frames"]) for t in tasks)
 m = [r for r in csv.DictReader(open(metrics)) if int(r["updates"]) == int(version)]
 csv_frames = int(m[-1]["frames"]) if m else -1
 checks = [
-    ("RSS peak growth after warm-up", f"{rss0/1024:.0f} -> {rss1/1024:.0f} MiB ({growth*100:+.1f}%)", "< +5%", growth < 0.05),
+    ("RSS floor growth after warm-up", f"{rss0/1024:.0f} -> {rss1/1024:.0f} MiB ({growth*100:+.1f}%; peaks {peak0/1024:.0f}, {peak1/1024:.0f})", "< +5%", growth < 0.05),
     ("open descriptors", f"max {fd0} -> max {fd1}", "<= +3", fd1 <= fd0 + 3),
     ("frames: metric vs tasks.csv", f"{frames_total} vs {ledger_frames} ({len(tasks)} tasks)", "equal", frames_total == ledger_frames),
     (f"frames: metrics.csv at update {version}", f"{csv_frames}", "equal", csv_frames == frames_total),

@@ -7,9 +7,14 @@ use common::model::memory::Memory;
 use common::model::MemoryEvents;
 use tch::{Kind, Tensor};
 
-/// coef·(‖A‖₂ + ‖B‖₂) (Frobenius norms).
+/// coef·(‖A‖₂ + ‖B‖₂) (Frobenius norms), with libtorch's norm as the
+/// authors' `torch.linalg.norm`: its backward is 0 where the norm is 0.
+/// A hand-written `sqrt(Σx²)` has an infinite derivative there, and the
+/// Hebbian StepLR drives A and B to the learning rate's scale (B ≈ 1e-23
+/// after 400 updates), where Σx² underflows to 0 in float: every gradient
+/// of B became NaN and training stopped (seed 1 on N4-S5 at 4.44M frames).
 pub fn hebbian_l2(a: &Tensor, b: &Tensor, coef: f64) -> Tensor {
-    (a.square().sum(Kind::Float).sqrt() + b.square().sum(Kind::Float).sqrt()) * coef
+    (a.norm() + b.norm()) * coef
 }
 
 /// Squared error between the memory's readout for `query_times [B, Q]`
@@ -69,5 +74,37 @@ mod tests {
         let a = Tensor::from_slice(&[3.0f32, 4.0]);
         let b = Tensor::from_slice(&[0.0f32, 2.0]);
         assert!((hebbian_l2(&a, &b, 0.5).double_value(&[]) - 3.5).abs() < 1e-6);
+    }
+
+    /// The penalty's gradient stays finite where Σx² underflows or is 0
+    /// (then it is the subgradient 0, as `torch.linalg.norm` gives: libtorch
+    /// sums the squares in float, so at 1e-23 the norm is already 0), and
+    /// is x/‖x‖ where the norm is representable.
+    #[test]
+    fn hebbian_l2_gradient_is_finite_at_and_near_zero() {
+        for scale in [0.0, 1e-30, 1e-23, 1e-15, 0.01] {
+            let opts = (Kind::Float, tch::Device::Cpu);
+            let a = (Tensor::ones([48, 16], opts) * scale).set_requires_grad(true);
+            let b = (Tensor::ones([16, 16], opts) * scale).set_requires_grad(true);
+            hebbian_l2(&a, &b, 1e-4).backward();
+            for (name, t, n) in [("A", &a, 48.0 * 16.0), ("B", &b, 16.0 * 16.0)] {
+                let g = t.grad();
+                assert!(
+                    bool::try_from(g.isfinite().all()).unwrap(),
+                    "gradient of {name} at scale {scale} is not finite"
+                );
+                // d‖x‖/dx = x/‖x‖ = 1/√n for a constant x ≠ 0.
+                let unit = 1e-4 / f64::sqrt(n);
+                let got = g.abs().max().double_value(&[]);
+                if scale >= 1e-15 {
+                    assert!(
+                        (got - unit).abs() <= 1e-3 * unit,
+                        "{name} at {scale}: {got}"
+                    );
+                } else {
+                    assert!(got <= unit * 1.001, "{name} at {scale}: {got}");
+                }
+            }
+        }
     }
 }
