@@ -38,6 +38,7 @@
 
 pub mod client;
 
+use std::future::Future;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -56,9 +57,6 @@ use common::rollout::TaskTrajectory;
 
 /// Seed-stream slots: actor `slot` plays the seeds `≡ slot (mod 2^24)`.
 pub const SEED_SLOTS: u64 = 1 << 24;
-/// After a stop signal, a round still playing gets this long before the
-/// process exits anyway (nothing of an actor needs flushing).
-const STOP_GRACE: Duration = Duration::from_secs(10);
 
 /// Command line of `actor`.
 #[derive(Parser, Debug)]
@@ -128,12 +126,10 @@ struct Shared {
     device: Device,
     /// The seed stream's position, carried from one session to the next.
     seeds: Mutex<SeedStream>,
-    /// Set by the signal handler; checked between rounds and sends.
+    /// Set when the shutdown future resolves; checked between rounds and sends.
     stop: watch::Receiver<bool>,
     /// Frames sent (accepted or not), for the log.
     frames_sent: AtomicU64,
-    /// Set once the loop noticed the stop and returned.
-    done: AtomicBool,
     /// Set with the stop: ends a round in play within one step, so that no
     /// thread is inside libtorch when the process exits.
     cancel: Arc<AtomicBool>,
@@ -266,8 +262,11 @@ async fn send_all(
     Ok(false)
 }
 
-/// Runs the actor until SIGINT/SIGTERM (exit 0) or a fatal error.
-pub fn run(args: Args) -> Result<()> {
+/// Runs the actor until `shutdown` resolves (the binary's: SIGINT or
+/// SIGTERM; a test's: a channel) or a fatal error. The round in play is
+/// cancelled within one step and its tasks are dropped; the runtime gives
+/// it a second to leave libtorch.
+pub fn run(args: Args, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
     if args.num_envs == 0 {
         bail!("--num-envs must be at least 1");
     }
@@ -295,12 +294,17 @@ pub fn run(args: Args) -> Result<()> {
         seeds: Mutex::new(SeedStream::training(slot, SEED_SLOTS)),
         stop: stop_rx.clone(),
         frames_sent: AtomicU64::new(0),
-        done: AtomicBool::new(false),
         cancel: Arc::new(AtomicBool::new(false)),
     });
     tracing::info!(%actor_id, seed_slot = slot, learner = %args.learner_addr, "actor starting");
     let res = runtime.block_on(async {
-        tokio::spawn(handle_signals(stop_tx, ctx.clone()));
+        let cancel = ctx.cancel.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            tracing::info!("stopping (the round in play is dropped)");
+            cancel.store(true, Ordering::Relaxed);
+            let _ = stop_tx.send(true);
+        });
         let mut backoff = Backoff::standard(slot);
         let ctx_ref: &Shared = &ctx;
         let mut stop = stop_rx.clone();
@@ -309,7 +313,6 @@ pub fn run(args: Args) -> Result<()> {
             _ = stop.wait_for(|s| *s) => Ok(()),
         }
     });
-    ctx.done.store(true, Ordering::Relaxed);
     runtime.shutdown_timeout(Duration::from_secs(1));
     res.context("acting for the learner")?;
     tracing::info!(
@@ -317,31 +320,4 @@ pub fn run(args: Args) -> Result<()> {
         "actor stopped"
     );
     Ok(())
-}
-
-/// Sets the stop flag on SIGINT or SIGTERM; exits the process if the
-/// acting loop has not returned within [`STOP_GRACE`].
-async fn handle_signals(stop: watch::Sender<bool>, ctx: Arc<Shared>) {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        let Ok(mut term) = signal(SignalKind::terminate()) else {
-            tracing::warn!("cannot listen for SIGTERM");
-            return;
-        };
-        tokio::select! {
-            _ = tokio::signal::ctrl_c() => {},
-            _ = term.recv() => {},
-        }
-    }
-    #[cfg(not(unix))]
-    let _ = tokio::signal::ctrl_c().await;
-    tracing::info!("signal received: stopping (the round in play is dropped)");
-    ctx.cancel.store(true, Ordering::Relaxed);
-    let _ = stop.send(true);
-    tokio::time::sleep(STOP_GRACE).await;
-    if !ctx.done.load(Ordering::Relaxed) {
-        eprintln!("the current round did not finish in {STOP_GRACE:?}; exiting");
-        std::process::exit(0);
-    }
 }

@@ -1,5 +1,10 @@
 //! What both binaries do at their edges, written once: turning a `--device`
-//! name into a libtorch device, and installing the `tracing` subscriber.
+//! name into a libtorch device, installing the `tracing` subscriber, and
+//! waiting for the signals that ask a process to stop. The libraries take a
+//! shutdown future instead of listening for signals themselves, so tests can
+//! stop them with a channel.
+
+use std::time::{Duration, Instant};
 
 use tch::Device;
 
@@ -44,6 +49,55 @@ pub fn init_tracing() {
         // Colour codes only for a person at a terminal, not in log files.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
+}
+
+/// Resolves at the next SIGINT or SIGTERM (Ctrl-C where there is no
+/// SIGTERM); poll it inside a tokio runtime. Where the handlers cannot be
+/// installed it warns and never resolves: a stop nobody can ask for is no
+/// reason to stop.
+pub async fn stop_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = match signal(SignalKind::terminate()) {
+            Ok(term) => term,
+            Err(err) => {
+                tracing::warn!(error = %err, "cannot listen for SIGTERM");
+                return std::future::pending().await;
+            }
+        };
+        let signalled = tokio::select! {
+            res = tokio::signal::ctrl_c() => res.is_ok(),
+            got = term.recv() => got.is_some(),
+        };
+        if !signalled {
+            tracing::warn!("the signal handlers are gone");
+            std::future::pending::<()>().await;
+        }
+    }
+    #[cfg(not(unix))]
+    if tokio::signal::ctrl_c().await.is_err() {
+        tracing::warn!("cannot listen for Ctrl-C");
+        std::future::pending::<()>().await;
+    }
+}
+
+/// A terminal's Ctrl-C reaches the whole process group, and a wrapper script
+/// forwarding it sends a second signal right after: signals this close to the
+/// first are the same stop request.
+pub const SAME_STOP_REQUEST: Duration = Duration::from_secs(2);
+
+/// For after a first stop signal (at `first`), on a task of its own: the
+/// next signal at least [`SAME_STOP_REQUEST`] later prints `message` and
+/// exits the process with `code` at once — the impatient second Ctrl-C.
+pub async fn exit_on_another_signal(first: Instant, message: &'static str, code: i32) {
+    loop {
+        stop_signal().await;
+        if first.elapsed() >= SAME_STOP_REQUEST {
+            eprintln!("{message}");
+            std::process::exit(code);
+        }
+    }
 }
 
 #[cfg(test)]

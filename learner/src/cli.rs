@@ -2,6 +2,7 @@
 //! in-process trainer (`--in-process`: envs, model and updates in this one
 //! process) or the gRPC learner that actors connect to.
 
+use std::future::Future;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -10,6 +11,7 @@ use clap::Parser;
 use tonic_health::pb::health_check_response::ServingStatus;
 
 use crate::config::TrainConfig;
+use crate::distributed::Listeners;
 use crate::service::DEFAULT_INITIAL_CREDITS;
 
 /// Command line of `learner`.
@@ -235,41 +237,95 @@ pub fn resolve_config(args: &Args) -> Result<TrainConfig> {
         .clone()
         .or(file_variant)
         .unwrap_or_else(|| "bimrl".to_owned());
-    let mut overrides = String::new();
-    if let Some(env) = &args.env {
-        overrides.push_str(&format!("[run]\nenv_id = {env:?}\n"));
-    }
-    if let Some(frames) = args.max_frames {
-        overrides.push_str(if overrides.is_empty() { "[run]\n" } else { "" });
-        overrides.push_str(&format!("total_frames = {frames}\n"));
-    }
     let mut merged = user.unwrap_or_default();
     merged.push('\n');
     let mut cfg =
         TrainConfig::resolve(&variant, Some(&merged)).context("resolving the training config")?;
-    if !overrides.is_empty() {
-        let mut value: toml::Value = toml::from_str(&cfg.to_toml()).context("config to TOML")?;
-        let over: toml::Value = toml::from_str(&overrides).context("command-line overrides")?;
-        if let (Some(run), Some(o)) = (
-            value.get_mut("run").and_then(|r| r.as_table_mut()),
-            over.get("run").and_then(|r| r.as_table()),
-        ) {
-            for (k, v) in o {
-                run.insert(k.clone(), v.clone());
-            }
-        }
-        cfg = value
-            .try_into()
-            .context("applying command-line overrides")?;
-        cfg.validate()?;
+    if let Some(env) = &args.env {
+        cfg.run.env_id = env.clone();
+    }
+    if let Some(frames) = args.max_frames {
+        cfg.run.total_frames = frames;
+    }
+    if args.env.is_some() || args.max_frames.is_some() {
+        cfg.validate().context("applying command-line overrides")?;
     }
     Ok(cfg)
 }
 
-/// Runs the learner.
-pub fn run(args: Args) -> Result<()> {
-    match &args.command {
-        Some(Command::Study {
+/// What one `learner` invocation does: a subcommand, or one of the modes
+/// its flags select (the flags users type stay: `learner --port` serves).
+#[derive(Debug)]
+pub enum Mode<'a> {
+    /// `study`, `report` or `watch`.
+    Command(&'a Command),
+    /// `--health-check URL`: probe a learner and exit.
+    HealthCheck(&'a str),
+    /// `--describe`: print the model's module tree.
+    Describe,
+    /// `--in-process`: envs, model and updates in this process.
+    InProcess,
+    /// The gRPC learner actors connect to (no mode flag).
+    Serve,
+}
+
+impl Args {
+    /// The mode these arguments select; a subcommand wins, then
+    /// `--health-check`, `--describe`, `--in-process`.
+    pub fn mode(&self) -> Mode<'_> {
+        if let Some(command) = &self.command {
+            Mode::Command(command)
+        } else if let Some(addr) = &self.health_check {
+            Mode::HealthCheck(addr)
+        } else if self.describe {
+            Mode::Describe
+        } else if self.in_process {
+            Mode::InProcess
+        } else {
+            Mode::Serve
+        }
+    }
+}
+
+/// Runs the learner in the mode `args` select. `shutdown` stops a serving
+/// learner (after the update in progress and a final checkpoint); the binary
+/// passes the stop signals, a test a channel.
+pub fn run(args: Args, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
+    match args.mode() {
+        Mode::Command(command) => run_command(command, &args),
+        Mode::HealthCheck(addr) => {
+            // Exit status 1 for anything but SERVING, as probes expect (not
+            // the 2 of main's error path).
+            match health_check(addr, HEALTH_CHECK_TIMEOUT) {
+                Ok(ServingStatus::Serving) => {
+                    println!("SERVING");
+                    return Ok(());
+                }
+                Ok(status) => println!("{}", status.as_str_name()),
+                Err(err) => println!("UNREACHABLE: {err:#}"),
+            }
+            std::process::exit(1);
+        }
+        Mode::Describe => {
+            let cfg = resolve_config(&args)?;
+            let device = common::edge::parse_device(&args.device)?;
+            let agent = common::model::Agent::new(&cfg.model_config()?, device, cfg.run.seed);
+            print!("{}", agent.describe());
+            Ok(())
+        }
+        Mode::InProcess => run_in_process(&args),
+        Mode::Serve => {
+            let cfg = resolve_config(&args)?;
+            let listeners = Listeners::bind(args.port, args.metrics_port)?;
+            serve(&args, cfg, listeners, shutdown)
+        }
+    }
+}
+
+/// `study`, `report` and `watch`.
+fn run_command(command: &Command, args: &Args) -> Result<()> {
+    match command {
+        Command::Study {
             spec,
             jobs,
             dry_run,
@@ -277,7 +333,7 @@ pub fn run(args: Args) -> Result<()> {
             variants,
             seeds,
             table_every,
-        }) => {
+        } => {
             let opts = crate::study::StudyOptions {
                 jobs: *jobs,
                 only: crate::study::RunFilter {
@@ -289,14 +345,14 @@ pub fn run(args: Args) -> Result<()> {
                 table_every: Duration::from_secs(*table_every),
                 dry_run: *dry_run,
             };
-            return crate::study::run_study(spec, &opts);
+            crate::study::run_study(spec, &opts)
         }
-        Some(Command::Report {
+        Command::Report {
             spec,
             figures,
             page,
-        }) => return crate::report::write_report(spec, figures.as_deref(), page),
-        Some(Command::Watch {
+        } => crate::report::write_report(spec, figures.as_deref(), page),
+        Command::Watch {
             run_dir,
             weights,
             task,
@@ -304,7 +360,7 @@ pub fn run(args: Args) -> Result<()> {
             sampled,
             out,
             step_ms,
-        }) => {
+        } => {
             let opts = crate::video::WatchOptions {
                 run_dir: run_dir.clone(),
                 weights: weights.clone(),
@@ -320,71 +376,68 @@ pub fn run(args: Args) -> Result<()> {
                 println!("task seed {seed}: returns by episode {}", r.join(" "));
             }
             println!("wrote {} ({} frames)", done.out.display(), done.frames);
-            return Ok(());
+            Ok(())
         }
-        None => {}
     }
-    if let Some(addr) = &args.health_check {
-        // Exit status 1 for anything but SERVING, as probes expect (not the
-        // 2 of main's error path).
-        match health_check(addr, HEALTH_CHECK_TIMEOUT) {
-            Ok(ServingStatus::Serving) => {
-                println!("SERVING");
-                return Ok(());
-            }
-            Ok(status) => println!("{}", status.as_str_name()),
-            Err(err) => println!("UNREACHABLE: {err:#}"),
-        }
-        std::process::exit(1);
-    }
-    let cfg = resolve_config(&args)?;
+}
+
+/// `--in-process`: trains in this process and prints the progress lines.
+fn run_in_process(args: &Args) -> Result<()> {
+    let cfg = resolve_config(args)?;
     let device = common::edge::parse_device(&args.device)?;
-    if args.describe {
-        let agent = common::model::Agent::new(&cfg.model_config()?, device, cfg.run.seed);
-        print!("{}", agent.describe());
-        return Ok(());
-    }
-    let run_dir = args
-        .run_dir
-        .clone()
-        .unwrap_or_else(|| crate::trainer::default_run_dir(&cfg));
-    if args.in_process {
+    let run_dir = run_dir(args, &cfg);
+    println!(
+        "training {} on {} in-process for {} frames ({} tasks of {} episodes per update), run dir {}",
+        cfg.run.variant,
+        cfg.run.env_id,
+        cfg.run.total_frames,
+        cfg.sampler.tasks_per_update,
+        cfg.run.episodes_per_task,
+        run_dir.display()
+    );
+    let opts = crate::trainer::InProcessOptions {
+        resume: args.resume,
+        checkpoints: crate::recorder::CheckpointPolicy {
+            every: args.checkpoint_every,
+            keep: args.keep_checkpoints as usize,
+        },
+    };
+    let summary =
+        crate::trainer::train_in_process(cfg, &run_dir, device, &opts, |line| println!("{line}"))?;
+    if let Some(last) = summary.curve.last() {
+        let rets: Vec<String> = last
+            .eval
+            .returns
+            .iter()
+            .map(|r| format!("{r:.3}"))
+            .collect();
         println!(
-            "training {} on {} in-process for {} frames ({} tasks of {} episodes per update), run dir {}",
-            cfg.run.variant,
-            cfg.run.env_id,
-            cfg.run.total_frames,
-            cfg.sampler.tasks_per_update,
-            cfg.run.episodes_per_task,
-            run_dir.display()
+            "done: {} frames, {} updates in {:.0} s; held-out return per episode [{}]",
+            summary.frames,
+            summary.updates,
+            summary.seconds,
+            rets.join(", ")
         );
-        let opts = crate::trainer::InProcessOptions {
-            resume: args.resume,
-            checkpoints: crate::recorder::CheckpointPolicy {
-                every: args.checkpoint_every,
-                keep: args.keep_checkpoints as usize,
-            },
-        };
-        let summary = crate::trainer::train_in_process(cfg, &run_dir, device, &opts, |line| {
-            println!("{line}")
-        })?;
-        if let Some(last) = summary.curve.last() {
-            let rets: Vec<String> = last
-                .eval
-                .returns
-                .iter()
-                .map(|r| format!("{r:.3}"))
-                .collect();
-            println!(
-                "done: {} frames, {} updates in {:.0} s; held-out return per episode [{}]",
-                summary.frames,
-                summary.updates,
-                summary.seconds,
-                rets.join(", ")
-            );
-        }
-        return Ok(());
     }
+    Ok(())
+}
+
+/// The run dir: `--run-dir`, else one named after the config.
+fn run_dir(args: &Args, cfg: &TrainConfig) -> PathBuf {
+    args.run_dir
+        .clone()
+        .unwrap_or_else(|| crate::trainer::default_run_dir(cfg))
+}
+
+/// The gRPC learner on `listeners` until its budget or `shutdown`.
+fn serve(
+    args: &Args,
+    cfg: TrainConfig,
+    listeners: Listeners,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let device = common::edge::parse_device(&args.device)?;
+    let run_dir = run_dir(args, &cfg);
     let tls = match (&args.tls_cert, &args.tls_key) {
         (Some(cert), Some(key)) => Some(
             crate::service::TlsIdentity::from_files(cert, key)
@@ -393,8 +446,6 @@ pub fn run(args: Args) -> Result<()> {
         _ => None,
     };
     let opts = crate::distributed::DistributedOptions {
-        port: args.port,
-        metrics_port: args.metrics_port,
         auth_token: args.auth_token.clone(),
         tls,
         max_policy_lag: args.max_policy_lag,
@@ -415,7 +466,7 @@ pub fn run(args: Args) -> Result<()> {
         run_dir = %run_dir.display(),
         "starting the distributed learner"
     );
-    crate::distributed::run_distributed(cfg, &run_dir, device, opts)
+    crate::distributed::run_distributed(cfg, &run_dir, device, opts, listeners, shutdown)
 }
 
 #[cfg(test)]

@@ -11,11 +11,13 @@
 //! first snapshot back before anything is served, so actors never see a
 //! version that was not trained.
 //!
-//! Shutdown: SIGINT or SIGTERM sets the stop flag; the trainer finishes the
-//! update in progress (a half-collected batch is dropped), writes the final
-//! checkpoint and returns; then the service turns NOT_SERVING, ends its
-//! streams and the process exits 0. Reaching the frame budget takes the same
-//! path. A second signal (2 s or more after the first) exits at once (130).
+//! Shutdown: the caller's shutdown future (the binary's: SIGINT or SIGTERM)
+//! sets the stop flag; the trainer finishes the update in progress (a
+//! half-collected batch is dropped), writes the final checkpoint and returns;
+//! then the service turns NOT_SERVING, ends its streams and
+//! [`run_distributed`] returns. Reaching the frame budget takes the same path.
+//! The caller binds the sockets ([`Listeners`]), so a test can serve on port 0
+//! and stop the learner with a channel, in-process.
 //!
 //! Versions: the policy version is `Learner::updates`, which checkpoints
 //! restore, so versions stay monotonic across a stop and `--resume`.
@@ -50,13 +52,6 @@ const RECV_POLL: Duration = Duration::from_millis(200);
 /// the command line).
 #[derive(Clone, Debug)]
 pub struct DistributedOptions {
-    /// Port of the gRPC service on all interfaces (0 = any free port; the
-    /// bound address is printed as `listening on ADDR` and written to
-    /// `RUN_DIR/learner.addr`).
-    pub port: u16,
-    /// Port of the metrics endpoint (0 = any free port, printed as
-    /// `metrics on ADDR` and written to `RUN_DIR/metrics.addr`).
-    pub metrics_port: Option<u16>,
     /// Bearer token actors must present.
     pub auth_token: Option<String>,
     /// TLS identity of the service (`None` = plaintext).
@@ -149,53 +144,47 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
-/// Sets the stop flag on SIGINT or SIGTERM; a second signal at least 2 s
-/// later exits at once.
-async fn handle_signals(stop: Arc<watch::Sender<bool>>) {
-    #[cfg(unix)]
-    let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-        Ok(term) => term,
-        Err(err) => {
-            tracing::warn!(error = %err, "cannot listen for SIGTERM");
-            return;
-        }
-    };
-    // A terminal's Ctrl-C reaches the whole process group, and a wrapper
-    // script forwarding it sends a second signal right after: repeats within
-    // this window are the same stop request, not an impatient second one.
-    const SAME_REQUEST: Duration = Duration::from_secs(2);
-    let mut first: Option<Instant> = None;
-    loop {
-        #[cfg(unix)]
-        let signalled = tokio::select! {
-            res = tokio::signal::ctrl_c() => res.is_ok(),
-            got = term.recv() => got.is_some(),
+/// The learner's bound sockets. The gRPC service's address is printed as
+/// `listening on ADDR` and written to `RUN_DIR/learner.addr` once it serves,
+/// the metrics endpoint's as `metrics on ADDR` and `RUN_DIR/metrics.addr`.
+#[derive(Debug)]
+pub struct Listeners {
+    /// The gRPC service actors connect to.
+    pub grpc: std::net::TcpListener,
+    /// The Prometheus endpoint, if any.
+    pub metrics: Option<std::net::TcpListener>,
+}
+
+impl Listeners {
+    /// Binds `port` (and `metrics_port`) on all interfaces; 0 picks a free
+    /// port. Connections that arrive before the learner serves wait in the
+    /// backlog.
+    pub fn bind(port: u16, metrics_port: Option<u16>) -> Result<Listeners> {
+        let bind = |port: u16, what: &str| -> Result<std::net::TcpListener> {
+            let listener = std::net::TcpListener::bind(("0.0.0.0", port))
+                .with_context(|| format!("binding the {what} port {port}"))?;
+            listener
+                .set_nonblocking(true)
+                .with_context(|| format!("making the {what} socket non-blocking"))?;
+            Ok(listener)
         };
-        #[cfg(not(unix))]
-        let signalled = tokio::signal::ctrl_c().await.is_ok();
-        if !signalled {
-            return;
-        }
-        if let Some(at) = first {
-            if at.elapsed() < SAME_REQUEST {
-                continue;
-            }
-            eprintln!("second signal: exiting without a final checkpoint");
-            std::process::exit(130);
-        }
-        first = Some(Instant::now());
-        tracing::info!("signal received: finishing the current update, then checkpointing");
-        let _ = stop.send(true);
+        Ok(Listeners {
+            grpc: bind(port, "gRPC")?,
+            metrics: metrics_port.map(|p| bind(p, "metrics")).transpose()?,
+        })
     }
 }
 
-/// Runs the distributed learner until the frame budget is reached or a
-/// signal stops it.
+/// Runs the distributed learner on `listeners` until the frame budget is
+/// reached or `shutdown` resolves (polled on the learner's runtime, so a
+/// signal future may be passed).
 pub fn run_distributed(
     cfg: TrainConfig,
     run_dir: &Path,
     device: Device,
     opts: DistributedOptions,
+    listeners: Listeners,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
     std::fs::create_dir_all(run_dir)
         .with_context(|| format!("creating run dir {}", run_dir.display()))?;
@@ -298,17 +287,13 @@ pub fn run_distributed(
     };
     let run_dir = run_dir.to_owned();
     let served = runtime.block_on(async move {
-        let listener = TcpListener::bind(("0.0.0.0", opts.port))
-            .await
-            .with_context(|| format!("binding the gRPC port {}", opts.port))?;
+        let listener = TcpListener::from_std(listeners.grpc).context("serving the gRPC socket")?;
         let addr = listener.local_addr().context("bound address")?;
         write_atomic(&run_dir.join("learner.addr"), &format!("{addr}\n"))?;
         println!("listening on {addr}");
         tracing::info!(%addr, "learner service listening");
-        if let Some(port) = opts.metrics_port {
-            let listener = TcpListener::bind(("0.0.0.0", port))
-                .await
-                .with_context(|| format!("binding the metrics port {port}"))?;
+        if let Some(listener) = listeners.metrics {
+            let listener = TcpListener::from_std(listener).context("serving the metrics socket")?;
             let addr = listener.local_addr().context("bound metrics address")?;
             write_atomic(&run_dir.join("metrics.addr"), &format!("{addr}\n"))?;
             println!("metrics on {addr}");
@@ -319,7 +304,11 @@ pub fn run_distributed(
             ));
         }
         let _ = std::io::stdout().flush();
-        tokio::spawn(handle_signals(stop_tx.clone()));
+        let stop = stop_tx.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            let _ = stop.send(true);
+        });
         let server = tokio::spawn(serve(
             listener,
             service_cfg,

@@ -1,11 +1,25 @@
-//! `learner` binary: parses the command line and hands over to the library.
+//! `learner` binary: parses the command line, owns the signals, and hands
+//! over to the library.
+
+use std::time::Instant;
 
 use clap::Parser;
 
 fn main() {
     common::edge::init_tracing();
     let args = learner::Args::parse();
-    if let Err(err) = learner::run(args) {
+    // SIGINT/SIGTERM stop a serving learner after the update in progress and
+    // a final checkpoint; a second signal exits at once.
+    let shutdown = async {
+        common::edge::stop_signal().await;
+        tracing::info!("signal received: finishing the current update, then checkpointing");
+        tokio::spawn(common::edge::exit_on_another_signal(
+            Instant::now(),
+            "second signal: exiting without a final checkpoint",
+            130,
+        ));
+    };
+    if let Err(err) = learner::run(args, shutdown) {
         eprintln!("error: {err:#}");
         std::process::exit(2);
     }

@@ -1,7 +1,8 @@
 //! The real `learner` and `actor` binaries as child processes on loopback:
 //! training across the wire, an actor killed and replaced, a learner
 //! stopped with SIGTERM and resumed on the same port, and hostile requests
-//! (no token, malformed, oversized, stale) while training goes on.
+//! (no token, malformed, oversized, stale) while training goes on; and the
+//! same two libraries in this one process, stopped by their shutdown futures.
 //!
 //! The binaries are (re)built once per test run with the same cargo and
 //! target dir as this test (`cargo build -p learner -p actor`), because
@@ -225,6 +226,102 @@ fn start_actor(dir: &Path, port: u16, extra: &[&str], tag: &str) -> Proc {
         &dir.join(format!("actor-{tag}.log")),
         tag,
     )
+}
+
+/// Waits up to `limit` for `ok`, polling every 200 ms.
+fn wait_for(limit: Duration, what: &str, ok: impl Fn() -> bool) {
+    let start = Instant::now();
+    while !ok() {
+        assert!(start.elapsed() < limit, "no {what} within {limit:?}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// `learner::run` and `actor::run` on threads of this process, each stopped
+/// by its shutdown future (a channel here, the signals in the binaries):
+/// the actor returns Ok, the learner finishes its update, writes the final
+/// checkpoint and returns Ok.
+#[test]
+fn learner_and_actor_run_in_process_and_stop_on_their_shutdown_futures() {
+    use clap::Parser;
+    let _turn = serial();
+    let dir = scratch("in-process");
+    let config = dir.join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    let run_dir = dir.join("run");
+    let args = learner::Args::try_parse_from([
+        "learner",
+        "--port",
+        "0",
+        "--variant",
+        "rl2",
+        "--checkpoint-every",
+        "0",
+        "--config",
+        &config.display().to_string(),
+        "--run-dir",
+        &run_dir.display().to_string(),
+    ])
+    .expect("learner args");
+    let (stop_learner, stopped) = tokio::sync::oneshot::channel::<()>();
+    let learner = std::thread::spawn(move || {
+        learner::run(args, async move {
+            let _ = stopped.await;
+        })
+    });
+    let addr_file = run_dir.join("learner.addr");
+    wait_for(Duration::from_secs(60), "learner.addr", || {
+        addr_file.exists()
+    });
+    let addr = std::fs::read_to_string(&addr_file).expect("learner.addr");
+    let port = port_of(addr.trim());
+
+    let args = actor::Args::try_parse_from([
+        "actor",
+        "--learner-addr",
+        &format!("http://127.0.0.1:{port}"),
+        "--num-envs",
+        "4",
+        "--actor-id",
+        "in-process",
+    ])
+    .expect("actor args");
+    let (stop_actor, stopped) = tokio::sync::oneshot::channel::<()>();
+    let actor = std::thread::spawn(move || {
+        actor::run(args, async move {
+            let _ = stopped.await;
+        })
+    });
+    // Two updates written to metrics.csv (its header is one line).
+    let rows = || {
+        std::fs::read_to_string(run_dir.join("metrics.csv"))
+            .map(|t| t.lines().count().saturating_sub(1))
+            .unwrap_or(0)
+    };
+    wait_for(Duration::from_secs(120), "2 updates in metrics.csv", || {
+        rows() >= 2
+    });
+
+    let _ = stop_actor.send(());
+    let started = Instant::now();
+    let acted = actor.join().expect("the actor thread panicked");
+    assert!(acted.is_ok(), "actor: {acted:?}");
+    assert!(
+        started.elapsed() < Duration::from_secs(15),
+        "actor took {:?}",
+        started.elapsed()
+    );
+    let _ = stop_learner.send(());
+    let trained = learner.join().expect("the learner thread panicked");
+    assert!(trained.is_ok(), "learner: {trained:?}");
+    let ckpts = learner::checkpoint::list(&run_dir);
+    let (saved, path) = ckpts.last().cloned().expect("a final checkpoint");
+    let meta = learner::checkpoint::read_meta(&path).expect("meta");
+    assert!(
+        saved >= 2 && meta.updates == saved && meta.frames > 0,
+        "{meta:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `GET /metrics` over a raw socket.

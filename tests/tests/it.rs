@@ -42,7 +42,10 @@ mod cli {
     fn learner_rejects_an_unknown_env_listing_the_known_ones() {
         let args = learner::Args::try_parse_from(["learner", "--env", "MiniGrid-Bogus-v0"])
             .expect("parses");
-        let msg = format!("{:#}", learner::run(args).unwrap_err());
+        let msg = format!(
+            "{:#}",
+            learner::run(args, std::future::pending()).unwrap_err()
+        );
         assert!(
             msg.contains("MiniGrid-Bogus-v0") && msg.contains("MiniGrid-MultiRoom-N4-S5-v1"),
             "{msg}"
