@@ -1,6 +1,8 @@
 //! What both binaries do at their edges, written once: turning a `--device`
-//! name into a libtorch device, installing the `tracing` subscriber, and
-//! waiting for the signals that ask a process to stop. The libraries take a
+//! name into a libtorch device, installing the `tracing` subscriber, writing
+//! to stdout ([`outln!`](crate::outln): a closed pipe ends the process
+//! quietly, as SIGPIPE would, instead of `println!`'s panic), and waiting for
+//! the signals that ask a process to stop. The libraries take a
 //! shutdown future instead of listening for signals themselves, so tests can
 //! stop them with a channel.
 
@@ -49,6 +51,49 @@ pub fn init_tracing() {
         // Colour codes only for a person at a terminal, not in log files.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
+}
+
+/// Exit status of a process whose stdout was closed: 128 + SIGPIPE, what a
+/// shell reports for a tool that SIGPIPE killed.
+pub const CLOSED_STDOUT_STATUS: i32 = 141;
+
+/// Writes `args` to stdout (line-buffered, as `print!`). A closed pipe
+/// (`learner --describe | head -1`) exits the process with
+/// [`CLOSED_STDOUT_STATUS`] and no message; other errors (a full disk under
+/// a redirect) warn on stderr once and are otherwise ignored, so a training
+/// run never stops for its progress lines.
+pub fn write_stdout(args: std::fmt::Arguments<'_>) {
+    use std::io::Write as _;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    static WARNED: AtomicBool = AtomicBool::new(false);
+    let mut out = std::io::stdout().lock();
+    if let Err(err) = out.write_fmt(args) {
+        if err.kind() == std::io::ErrorKind::BrokenPipe {
+            std::process::exit(CLOSED_STDOUT_STATUS);
+        }
+        if !WARNED.swap(true, Ordering::Relaxed) {
+            eprintln!("warning: cannot write to stdout ({err}); output is lost");
+        }
+    }
+}
+
+/// `print!` through [`write_stdout`].
+#[macro_export]
+macro_rules! out {
+    ($($arg:tt)*) => {
+        $crate::edge::write_stdout(format_args!($($arg)*))
+    };
+}
+
+/// `println!` through [`write_stdout`].
+#[macro_export]
+macro_rules! outln {
+    () => {
+        $crate::edge::write_stdout(format_args!("\n"))
+    };
+    ($($arg:tt)*) => {
+        $crate::edge::write_stdout(format_args!("{}\n", format_args!($($arg)*)))
+    };
 }
 
 /// Resolves at the next SIGINT or SIGTERM (Ctrl-C where there is no

@@ -298,11 +298,11 @@ pub fn run(args: Args, shutdown: impl Future<Output = ()> + Send + 'static) -> R
             // the 2 of main's error path).
             match health_check(addr, HEALTH_CHECK_TIMEOUT) {
                 Ok(ServingStatus::Serving) => {
-                    println!("SERVING");
+                    common::outln!("SERVING");
                     return Ok(());
                 }
-                Ok(status) => println!("{}", status.as_str_name()),
-                Err(err) => println!("UNREACHABLE: {err:#}"),
+                Ok(status) => common::outln!("{}", status.as_str_name()),
+                Err(err) => common::outln!("UNREACHABLE: {err:#}"),
             }
             std::process::exit(1);
         }
@@ -310,7 +310,7 @@ pub fn run(args: Args, shutdown: impl Future<Output = ()> + Send + 'static) -> R
             let cfg = resolve_config(&args)?;
             let device = common::edge::parse_device(&args.device)?;
             let agent = common::model::Agent::new(&cfg.model_config()?, device, cfg.run.seed);
-            print!("{}", agent.describe());
+            common::out!("{}", agent.describe());
             Ok(())
         }
         Mode::InProcess => run_in_process(&args),
@@ -373,9 +373,9 @@ fn run_command(command: &Command, args: &Args) -> Result<()> {
             let done = crate::video::watch(&opts, common::edge::parse_device(&args.device)?)?;
             for (seed, returns) in &done.tasks {
                 let r: Vec<String> = returns.iter().map(|r| format!("{r:.2}")).collect();
-                println!("task seed {seed}: returns by episode {}", r.join(" "));
+                common::outln!("task seed {seed}: returns by episode {}", r.join(" "));
             }
-            println!("wrote {} ({} frames)", done.out.display(), done.frames);
+            common::outln!("wrote {} ({} frames)", done.out.display(), done.frames);
             Ok(())
         }
     }
@@ -386,7 +386,7 @@ fn run_in_process(args: &Args) -> Result<()> {
     let cfg = resolve_config(args)?;
     let device = common::edge::parse_device(&args.device)?;
     let run_dir = run_dir(args, &cfg);
-    println!(
+    common::outln!(
         "training {} on {} in-process for {} frames ({} tasks of {} episodes per update), run dir {}",
         cfg.run.variant,
         cfg.run.env_id,
@@ -402,8 +402,9 @@ fn run_in_process(args: &Args) -> Result<()> {
             keep: args.keep_checkpoints as usize,
         },
     };
-    let summary =
-        crate::trainer::train_in_process(cfg, &run_dir, device, &opts, |line| println!("{line}"))?;
+    let summary = crate::trainer::train_in_process(cfg, &run_dir, device, &opts, |line| {
+        common::outln!("{line}")
+    })?;
     if let Some(last) = summary.curve.last() {
         let rets: Vec<String> = last
             .eval
@@ -411,7 +412,7 @@ fn run_in_process(args: &Args) -> Result<()> {
             .iter()
             .map(|r| format!("{r:.3}"))
             .collect();
-        println!(
+        common::outln!(
             "done: {} frames, {} updates in {:.0} s; held-out return per episode [{}]",
             summary.frames,
             summary.updates,

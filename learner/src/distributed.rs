@@ -290,13 +290,13 @@ pub fn run_distributed(
         let listener = TcpListener::from_std(listeners.grpc).context("serving the gRPC socket")?;
         let addr = listener.local_addr().context("bound address")?;
         write_atomic(&run_dir.join("learner.addr"), &format!("{addr}\n"))?;
-        println!("listening on {addr}");
+        common::outln!("listening on {addr}");
         tracing::info!(%addr, "learner service listening");
         if let Some(listener) = listeners.metrics {
             let listener = TcpListener::from_std(listener).context("serving the metrics socket")?;
             let addr = listener.local_addr().context("bound metrics address")?;
             write_atomic(&run_dir.join("metrics.addr"), &format!("{addr}\n"))?;
-            println!("metrics on {addr}");
+            common::outln!("metrics on {addr}");
             tokio::spawn(serve_metrics(
                 listener,
                 metrics.clone(),
@@ -354,7 +354,7 @@ fn build_learner(
                 let meta = checkpoint::load(&dir, &mut learner)
                     .with_context(|| format!("resuming from {}", dir.display()))?;
                 run_id = meta.run_id;
-                println!(
+                common::outln!(
                     "resumed from {} (update {}, {} frames)",
                     dir.display(),
                     meta.updates,
@@ -406,7 +406,7 @@ impl Progress {
 
     fn finish(&self) {
         if self.tty {
-            println!();
+            common::outln!();
         }
     }
 }
@@ -587,7 +587,7 @@ impl Trainer {
                 checkpoint_share = format!("{:.3}", times.checkpoint / wall.max(1e-9)),
                 "trainer stopped"
             );
-            println!(
+            common::outln!(
                 "trainer time: update {:.1} s, publish {:.2} s, receive {:.1} s, eval + record {:.1} s, final {:.2} s of {wall:.1} s",
                 times.update, times.publish, times.receive, times.eval, times.checkpoint
             );

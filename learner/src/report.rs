@@ -365,7 +365,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     std::fs::write(page, md).with_context(|| format!("writing {}", page.display()))?;
-    println!(
+    common::outln!(
         "wrote {} and the figures in {}",
         page.display(),
         fig_dir.display()

@@ -393,7 +393,7 @@ pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
             }
         })
         .collect();
-    println!(
+    common::outln!(
         "study {:?}: {} runs ({} done), {} at a time, run dirs under {}",
         spec.name,
         runs.len(),
@@ -402,7 +402,7 @@ pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
         out.display()
     );
     if opts.dry_run {
-        print!("{}", table(&runs, &states, &out, None));
+        common::out!("{}", table(&runs, &states, &out, None));
         return Ok(());
     }
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -411,7 +411,7 @@ pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
         .build()
         .context("starting the tokio runtime")?;
     runtime.block_on(supervise(&spec, &runs, &mut states, &out, jobs, opts))?;
-    print!("{}", table(&runs, &states, &out, None));
+    common::out!("{}", table(&runs, &states, &out, None));
     let failed: Vec<String> = runs
         .iter()
         .zip(&states)
@@ -468,7 +468,7 @@ async fn supervise(
             _ = tokio::signal::ctrl_c() => true,
         };
         if stop {
-            println!("\nstopping: the runs resume from their checkpoints next time");
+            common::outln!("\nstopping: the runs resume from their checkpoints next time");
             for (i, mut child) in children.drain(..) {
                 let _ = child.start_kill();
                 let _ = child.wait().await;
@@ -498,9 +498,9 @@ async fn supervise(
         {
             let text = table(runs, states, out, Some(started.elapsed()));
             if tty {
-                print!("\x1b[H\x1b[2J{text}");
+                common::out!("\x1b[H\x1b[2J{text}");
             } else {
-                print!("{text}");
+                common::out!("{text}");
             }
             let _ = std::io::stdout().flush();
             last_table = Instant::now();

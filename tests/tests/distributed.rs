@@ -228,6 +228,30 @@ fn start_actor(dir: &Path, port: u16, extra: &[&str], tag: &str) -> Proc {
     )
 }
 
+/// `learner --describe | head -1` with the pipe already closed: the
+/// learner exits with 141 (128 + SIGPIPE) and no panic, as a tool killed by
+/// SIGPIPE would (Rust ignores SIGPIPE, and `println!` panics on EPIPE).
+#[test]
+fn a_closed_stdout_ends_the_learner_quietly() {
+    let mut child = Command::new(&binaries().0)
+        .args(["--describe", "--variant", "rl2"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("learner starts");
+    drop(child.stdout.take());
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .expect("stderr")
+        .read_to_string(&mut stderr)
+        .expect("stderr readable");
+    let status = child.wait().expect("learner exits");
+    assert_eq!(status.code(), Some(141), "{status:?}; stderr: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
 /// Waits up to `limit` for `ok`, polling every 200 ms.
 fn wait_for(limit: Duration, what: &str, ok: impl Fn() -> bool) {
     let start = Instant::now();
