@@ -9,12 +9,13 @@
 //! the update and before its checkpoint; a resumed run drops the rows of
 //! updates its checkpoint does not hold, as the other CSVs do.
 
-use std::fs::{File, OpenOptions};
+use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
+use crate::recorder::open_csv_keeping;
 use crate::service::Submitted;
 
 /// Where a trained task came from, and its size.
@@ -64,30 +65,17 @@ impl TaskLedger {
     /// rows of updates up to `updates` (a resumed run).
     pub fn open(run_dir: &Path, updates: u64) -> Result<TaskLedger> {
         let path = run_dir.join(LEDGER_FILE);
-        let mut body = format!("{HEADER}\n");
-        if updates > 0 {
-            if let Ok(text) = std::fs::read_to_string(&path) {
-                for line in text.lines().skip(1) {
-                    // A torn last line (a crash mid-write) has no valid
-                    // update number or too few fields: dropped.
-                    let keep = line.split(',').count() == 7
-                        && line
-                            .split(',')
-                            .next()
-                            .and_then(|u| u.parse::<u64>().ok())
-                            .is_some_and(|u| u <= updates);
-                    if keep {
-                        body.push_str(line);
-                        body.push('\n');
-                    }
-                }
-            }
-        }
-        std::fs::write(&path, body).with_context(|| format!("writing {}", path.display()))?;
-        let file = OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .with_context(|| format!("opening {}", path.display()))?;
+        // A torn last line (a crash mid-write) has no valid update number
+        // or too few fields: dropped.
+        let keep = |line: &str| {
+            line.split(',').count() == 7
+                && line
+                    .split(',')
+                    .next()
+                    .and_then(|u| u.parse::<u64>().ok())
+                    .is_some_and(|u| u <= updates)
+        };
+        let file = open_csv_keeping(&path, HEADER, (updates > 0).then_some(&keep))?;
         Ok(TaskLedger {
             out: BufWriter::new(file),
             path,

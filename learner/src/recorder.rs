@@ -314,7 +314,21 @@ impl RunRecorder {
 /// they belong to updates the checkpoint does not hold) or creates it with
 /// `header`.
 fn open_csv(path: &Path, resumed: bool, header: &str, updates: u64) -> Result<File> {
-    if resumed && path.is_file() {
+    let keep = |line: &str| row_updates(line).is_some_and(|u| u <= updates);
+    open_csv_keeping(path, header, resumed.then_some(&keep))
+}
+
+/// Opens one of a run dir's CSVs for appending. With `keep` (a resumed run)
+/// an existing file keeps its header and the rows `keep` accepts — not those
+/// of updates past the checkpoint, nor a torn last line — and a file with
+/// another header is refused; otherwise, or when there is no file, it starts
+/// fresh with `header`.
+pub(crate) fn open_csv_keeping(
+    path: &Path,
+    header: &str,
+    keep: Option<&dyn Fn(&str) -> bool>,
+) -> Result<File> {
+    if let Some(keep) = keep.filter(|_| path.is_file()) {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         if text.lines().next() != Some(header) {
@@ -324,14 +338,11 @@ fn open_csv(path: &Path, resumed: bool, header: &str, updates: u64) -> Result<Fi
                 path.display()
             );
         }
-        let kept: Vec<&str> = text
-            .lines()
-            .enumerate()
-            .filter(|(i, line)| *i == 0 || row_updates(line).is_some_and(|u| u <= updates))
-            .map(|(_, line)| line)
-            .collect();
-        let mut body = kept.join("\n");
-        body.push('\n');
+        let mut body = format!("{header}\n");
+        for line in text.lines().skip(1).filter(|line| keep(line)) {
+            body.push_str(line);
+            body.push('\n');
+        }
         std::fs::write(path, body).with_context(|| format!("rewriting {}", path.display()))?;
         return OpenOptions::new()
             .append(true)
