@@ -172,7 +172,10 @@ fn port_of(addr: &str) -> u16 {
         .unwrap_or_else(|| panic!("no port in {addr:?}"))
 }
 
-fn start_learner(dir: &Path, port: u16, extra: &[&str], tag: &str) -> LearnerProc {
+/// The learner's command line (without the program name) for the tiny run
+/// in `dir` (its config written there, run dir `dir/run`); `rl2` unless
+/// `extra` names a variant.
+fn learner_args(dir: &Path, port: u16, extra: &[&str]) -> Vec<String> {
     let config = dir.join("tiny.toml");
     std::fs::write(&config, TINY).expect("config");
     let mut args: Vec<String> = [
@@ -192,6 +195,28 @@ fn start_learner(dir: &Path, port: u16, extra: &[&str], tag: &str) -> LearnerPro
         args.extend(["--variant".into(), "rl2".into()]);
     }
     args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+/// The actor's command line (without the program name): 4 envs, id `tag`.
+fn actor_args(port: u16, extra: &[&str], tag: &str) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "--learner-addr",
+        &format!("http://127.0.0.1:{port}"),
+        "--num-envs",
+        "4",
+        "--actor-id",
+        tag,
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn start_learner(dir: &Path, port: u16, extra: &[&str], tag: &str) -> LearnerProc {
+    let args = learner_args(dir, port, extra);
     let proc = Proc::spawn(
         &binaries().0,
         &args,
@@ -208,18 +233,7 @@ fn start_learner(dir: &Path, port: u16, extra: &[&str], tag: &str) -> LearnerPro
 }
 
 fn start_actor(dir: &Path, port: u16, extra: &[&str], tag: &str) -> Proc {
-    let mut args: Vec<String> = [
-        "--learner-addr",
-        &format!("http://127.0.0.1:{port}"),
-        "--num-envs",
-        "4",
-        "--actor-id",
-        tag,
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    args.extend(extra.iter().map(|s| s.to_string()));
+    let args = actor_args(port, extra, tag);
     Proc::spawn(
         &binaries().1,
         &args,
@@ -270,23 +284,13 @@ fn learner_and_actor_run_in_process_and_stop_on_their_shutdown_futures() {
     use clap::Parser;
     let _turn = serial();
     let dir = scratch("in-process");
-    let config = dir.join("tiny.toml");
-    std::fs::write(&config, TINY).expect("config");
     let run_dir = dir.join("run");
-    let args = learner::Args::try_parse_from([
-        "learner",
-        "--port",
-        "0",
-        "--variant",
-        "rl2",
-        "--checkpoint-every",
-        "0",
-        "--config",
-        &config.display().to_string(),
-        "--run-dir",
-        &run_dir.display().to_string(),
-    ])
-    .expect("learner args");
+    let args = std::iter::once("learner".to_owned()).chain(learner_args(
+        &dir,
+        0,
+        &["--checkpoint-every", "0"],
+    ));
+    let args = learner::Args::try_parse_from(args).expect("learner args");
     let (stop_learner, stopped) = tokio::sync::oneshot::channel::<()>();
     let learner = std::thread::spawn(move || {
         learner::run(args, async move {
@@ -300,16 +304,8 @@ fn learner_and_actor_run_in_process_and_stop_on_their_shutdown_futures() {
     let addr = std::fs::read_to_string(&addr_file).expect("learner.addr");
     let port = port_of(addr.trim());
 
-    let args = actor::Args::try_parse_from([
-        "actor",
-        "--learner-addr",
-        &format!("http://127.0.0.1:{port}"),
-        "--num-envs",
-        "4",
-        "--actor-id",
-        "in-process",
-    ])
-    .expect("actor args");
+    let args = std::iter::once("actor".to_owned()).chain(actor_args(port, &[], "in-process"));
+    let args = actor::Args::try_parse_from(args).expect("actor args");
     let (stop_actor, stopped) = tokio::sync::oneshot::channel::<()>();
     let actor = std::thread::spawn(move || {
         actor::run(args, async move {
