@@ -482,11 +482,19 @@ impl Memory {
         )
     }
 
-    /// Hebbian readout tokens of every step at once. The Hebbian matrix
-    /// starts empty, changes at each `events` step in order (consolidation of
-    /// the listed steps, or a task reset), and every step reads the matrix in
-    /// force at its start. `hebb_values [T·N, V]` are the encoded values of
-    /// every step. Returns `(key, value)` tokens `[T·N, V]`.
+    /// Hebbian readout tokens of every step at once. Each env's Hebbian
+    /// matrix starts empty and changes only at its own `events` (a
+    /// consolidation of the listed steps, or a task reset), and every step
+    /// reads the matrix in force at its start. `hebb_values [T·N, V]` are
+    /// the encoded values of every step. Returns `(key, value)` tokens
+    /// `[T·N, V]`.
+    ///
+    /// The events are replayed by rank, not by step: round j applies every
+    /// env's j-th event at once, so a batch pays a few rounds (an env has
+    /// one event per episode end) however its envs' episode ends are spread
+    /// over time, where a replay step by step paid one update per distinct
+    /// step. An env untouched in a round keeps its matrix exactly (its gate
+    /// is 0 and its keep factor 1), as it did in the step-by-step replay.
     pub fn hebbian_tokens(
         &self,
         q: &MemoryQueries,
@@ -509,38 +517,45 @@ impl Memory {
         // Consolidation sees z-normalised keys and values (D17).
         let keys = self.hebbian.key_norm.forward(&keys);
         let vals = self.hebbian.value_norm.forward(&vals);
+        let plan = EventRounds::plan(events, t_len as usize, n as usize);
         let mut w = Tensor::zeros([n, k, v], (Kind::Float, device));
         let mut written = Tensor::zeros([n], (Kind::Float, device));
-        let mut raws = Vec::new();
-        let mut flags = Vec::new();
-        let mut prev = 0;
-        let mut bounds: Vec<(i64, Option<&HebbianEvent>)> =
-            events.iter().map(|e| (e.step, Some(e))).collect();
-        bounds.push((t_len, None));
-        for (step, event) in bounds {
-            if step > prev {
-                let seg = step - prev;
-                raws.push(query.narrow(1, prev, seg).bmm(&w)); // [N, seg, V]
-                flags.push(written.unsqueeze(1).expand([n, seg], false));
-                prev = step;
-            }
-            let Some(e) = event else { break };
-            if let Some(chosen) = &e.chosen_steps {
-                let picked = &keys * chosen.unsqueeze(2);
+        let mut matrices = vec![w.shallow_clone()];
+        let mut flags = vec![written.shallow_clone()];
+        let to_device =
+            |host: &[f32], shape: &[i64]| Tensor::from_slice(host).reshape(shape).to_device(device);
+        for round in &plan.rounds {
+            if let Some(chosen) = &round.chosen {
+                let picked = &keys * to_device(chosen, &[n, t_len]).unsqueeze(2);
                 let kt = picked.transpose(1, 2);
-                let gate = e.gate.reshape([-1, 1, 1]);
-                w = hebbian_update(&w, a, b, &kt.bmm(&vals), &kt.bmm(&picked), &rule, &gate);
-                written = written.maximum(&e.gate);
+                let gate = to_device(&round.gate, &[n]);
+                w = hebbian_update(
+                    &w,
+                    a,
+                    b,
+                    &kt.bmm(&vals),
+                    &kt.bmm(&picked),
+                    &rule,
+                    &gate.reshape([-1, 1, 1]),
+                );
+                written = written.maximum(&gate);
             }
-            if let Some(keep) = &e.keep {
+            if let Some(keep) = &round.keep {
+                let keep = to_device(keep, &[n]);
                 w = &w * keep.reshape([-1, 1, 1]);
                 written = &written * keep;
             }
+            matrices.push(w.shallow_clone());
+            flags.push(written.shallow_clone());
         }
-        let raw = Tensor::cat(&raws, 1)
+        // [R+1, N, T]: 1 where a step reads the matrix after R events.
+        let reads = to_device(&plan.reads, &[plan.rounds.len() as i64 + 1, n, t_len]);
+        let raw = (query.unsqueeze(0).matmul(&Tensor::stack(&matrices, 0)) * reads.unsqueeze(3))
+            .sum_dim_intlist(0, false, Kind::Float) // [N, T, V]
             .transpose(0, 1)
             .reshape([t_len * n, v]);
-        let written = Tensor::cat(&flags, 1)
+        let written = (reads * Tensor::stack(&flags, 0).unsqueeze(2))
+            .sum_dim_intlist(0, false, Kind::Float) // [N, T]
             .transpose(0, 1)
             .reshape([t_len * n, 1]);
         let agg = self
@@ -767,11 +782,19 @@ impl Memory {
     /// their Hebbian matrix: W ← W + η·ΔW, `hebb_steps` times, with
     /// ΔW = A·(w_max − W)ᵀ·C − (B·Wᵀ·R)ᵀ, C = KᵀV, R = KᵀK over the
     /// consolidated slots' z-normalised keys and values (A, B raw: D17).
-    pub fn consolidate(&self, state: &mut MemoryState, ending: &Tensor) {
+    /// Returns the consolidated slots `[N, L]` and the gate `[N]` (1 for
+    /// the envs whose non-empty episode ends), or `None` without a Hebbian
+    /// memory.
+    pub fn consolidate(
+        &self,
+        state: &mut MemoryState,
+        ending: &Tensor,
+    ) -> Option<(Tensor, Tensor)> {
         if !self.cfg.hebbian {
-            return;
+            return None;
         }
-        let chosen = self.consolidation_mask(state).unsqueeze(2); // [N, L, 1]
+        let mask = self.consolidation_mask(state);
+        let chosen = mask.unsqueeze(2); // [N, L, 1]
         let keys = self.hebbian.key_norm.forward(&state.hebb_keys) * &chosen;
         let values = self.hebbian.value_norm.forward(&state.hebb_values);
         let kt = keys.transpose(1, 2);
@@ -792,7 +815,9 @@ impl Memory {
             &gate,
         );
         state.hebb = w;
-        state.hebb_written = state.hebb_written.maximum(&gate.reshape([-1]));
+        let gate = gate.reshape([-1]);
+        state.hebb_written = state.hebb_written.maximum(&gate);
+        Some((mask, gate))
     }
 
     /// The episodic write key of `(obs, belief)` pairs: what newness is
@@ -814,18 +839,110 @@ impl Memory {
 }
 
 /// A change of the Hebbian matrix at the start of `step` (for
-/// [`Memory::hebbian_tokens`]).
-#[derive(Debug)]
+/// [`Memory::hebbian_tokens`]), recorded on the host by a pass that replays
+/// the memory step by step.
+#[derive(Clone, Debug, PartialEq)]
 pub struct HebbianEvent {
     /// The step at whose start it happens.
     pub step: i64,
-    /// `[N, T]` 1 for the steps consolidated now (the ending episode's chosen
-    /// slots), with `gate [N]` 1 for the envs whose episode ends.
-    pub chosen_steps: Option<Tensor>,
-    /// `[N]` consolidation gate.
-    pub gate: Tensor,
+    /// `[N, T]` row-major, 1 for the steps consolidated now (the ending
+    /// episode's chosen slots) of the envs whose `gate` is 1.
+    pub chosen_steps: Option<Vec<f32>>,
+    /// `[N]` consolidation gate: 1 for the envs whose episode ends.
+    pub gate: Vec<f32>,
     /// `[N]` 0 for envs starting a new task (their matrix empties).
-    pub keep: Option<Tensor>,
+    pub keep: Option<Vec<f32>>,
+}
+
+impl HebbianEvent {
+    /// Whether this event consolidates into env `env`'s matrix.
+    fn consolidates(&self, env: usize) -> bool {
+        self.chosen_steps.is_some() && self.gate[env] != 0.0
+    }
+
+    /// Whether this event empties env `env`'s matrix.
+    fn resets(&self, env: usize) -> bool {
+        self.keep.as_ref().is_some_and(|keep| keep[env] != 1.0)
+    }
+}
+
+/// One round of [`EventRounds`]: every env's j-th event, as host tensors.
+#[derive(Debug, PartialEq)]
+struct EventRound {
+    /// `[N, T]` consolidated steps (`None`: no env consolidates this round).
+    chosen: Option<Vec<f32>>,
+    /// `[N]` consolidation gates.
+    gate: Vec<f32>,
+    /// `[N]` keep factors (`None`: no env resets this round).
+    keep: Option<Vec<f32>>,
+}
+
+/// Hebbian events regrouped by rank per env, and which matrix each step
+/// reads: `reads[j][n][t]` is 1 where env n's step t comes after exactly j
+/// of its events (an event at step t comes before step t's read).
+#[derive(Debug, PartialEq)]
+struct EventRounds {
+    rounds: Vec<EventRound>,
+    /// `[R + 1, N, T]` row-major.
+    reads: Vec<f32>,
+}
+
+impl EventRounds {
+    fn plan(events: &[HebbianEvent], t_len: usize, n: usize) -> EventRounds {
+        // An env's events are those that change its matrix: a reset of a
+        // matrix that is already empty is none (padded steps each start a
+        // fresh task, so a padded tail would otherwise be one round a step).
+        let mine: Vec<Vec<&HebbianEvent>> = (0..n)
+            .map(|env| {
+                let mut dirty = false;
+                let mut list = Vec::new();
+                for e in events {
+                    let (adds, empties) = (e.consolidates(env), e.resets(env));
+                    if adds || (empties && dirty) {
+                        list.push(e);
+                    }
+                    dirty = (dirty || adds) && !empties;
+                }
+                list
+            })
+            .collect();
+        let count = mine.iter().map(Vec::len).max().unwrap_or(0);
+        let rounds = (0..count)
+            .map(|j| {
+                let mut round = EventRound {
+                    chosen: None,
+                    gate: vec![0.0; n],
+                    keep: None,
+                };
+                for (env, list) in mine.iter().enumerate() {
+                    let Some(e) = list.get(j) else { continue };
+                    if let Some(chosen) = &e.chosen_steps {
+                        if e.gate[env] != 0.0 {
+                            let row = env * t_len..(env + 1) * t_len;
+                            round.chosen.get_or_insert_with(|| vec![0.0; n * t_len])[row.clone()]
+                                .copy_from_slice(&chosen[row]);
+                            round.gate[env] = e.gate[env];
+                        }
+                    }
+                    if let Some(keep) = &e.keep {
+                        round.keep.get_or_insert_with(|| vec![1.0; n])[env] = keep[env];
+                    }
+                }
+                round
+            })
+            .collect();
+        let mut reads = vec![0.0; (count + 1) * n * t_len];
+        for (env, list) in mine.iter().enumerate() {
+            let mut seen = 0;
+            for t in 0..t_len {
+                while seen < list.len() && list[seen].step <= t as i64 {
+                    seen += 1;
+                }
+                reads[(seen * n + env) * t_len + t] = 1.0;
+            }
+        }
+        EventRounds { rounds, reads }
+    }
 }
 
 /// The fixed hyperparameters of the Hebbian rule.
@@ -855,12 +972,15 @@ pub fn hebbian_update(
     let size = w.size();
     let (n, k, v) = (size[0], size[1], size[2]);
     let a = a.unsqueeze(0).expand([n, k, v], false);
-    let b = b.unsqueeze(0).expand([n, v, v], false);
+    // (B·Wᵀ·R)ᵀ = R·W·Bᵀ (R = KᵀK is symmetric): two products, no transposes
+    // of the result. The gate is 0 or 1, so η·gate scales exactly as η did.
+    let bt = b.tr().unsqueeze(0).expand([n, v, v], false);
+    let step = gate * rule.lr;
     let mut w = w.shallow_clone();
     for _ in 0..rule.steps {
-        let grow = a.bmm(&(-&w + rule.w_max).transpose(1, 2)).bmm(corr);
-        let decay = b.bmm(&w.transpose(1, 2)).bmm(reg).transpose(1, 2);
-        w = &w + (grow - decay) * rule.lr * gate;
+        let grow = a.bmm(&w.rsub_scalar(rule.w_max).transpose(1, 2)).bmm(corr);
+        let decay = reg.bmm(&w).bmm(&bt);
+        w = &w + (grow - decay) * &step;
     }
     w
 }
@@ -877,4 +997,118 @@ pub fn kth_nearest_distance(keys: &Tensor, filled: &Tensor, query: &Tensor, k: i
     let (kth, _) = dist.kthvalue(kk, 1, false);
     let short = filled.sum_dim_intlist(1, false, Kind::Float).lt(k as f64);
     kth.masked_fill(&short, 0.0)
+}
+
+#[cfg(test)]
+mod event_rounds_tests {
+    use super::{EventRounds, HebbianEvent};
+
+    fn consolidation(step: i64, gate: &[f32], chosen: &[f32]) -> HebbianEvent {
+        HebbianEvent {
+            step,
+            chosen_steps: Some(chosen.to_vec()),
+            gate: gate.to_vec(),
+            keep: None,
+        }
+    }
+
+    /// Three envs over 6 steps. Env 0 consolidates at 2 and 4; env 1 at 3,
+    /// then starts a new task at 5; env 2 never changes. Step replay would
+    /// take 4 events; by rank it is 2 rounds.
+    #[test]
+    fn events_regroup_by_rank_per_env_and_steps_read_the_matrix_in_force() {
+        let (t, n) = (6, 3);
+        let row = |env: usize, steps: &[usize]| {
+            let mut v = vec![0.0; n * t];
+            for &s in steps {
+                v[env * t + s] = 1.0;
+            }
+            v
+        };
+        let mut both = row(0, &[0, 1]);
+        both[t..2 * t].copy_from_slice(&row(1, &[1, 2])[t..2 * t]);
+        let events = vec![
+            consolidation(2, &[1.0, 0.0, 0.0], &row(0, &[0, 1])),
+            consolidation(3, &[0.0, 1.0, 0.0], &row(1, &[1, 2])),
+            consolidation(4, &[1.0, 0.0, 0.0], &row(0, &[3])),
+            HebbianEvent {
+                step: 5,
+                chosen_steps: None,
+                gate: vec![0.0; n],
+                keep: Some(vec![1.0, 0.0, 1.0]),
+            },
+        ];
+        let plan = EventRounds::plan(&events, t, n);
+        assert_eq!(plan.rounds.len(), 2);
+        assert_eq!(plan.rounds[0].gate, vec![1.0, 1.0, 0.0]);
+        assert_eq!(plan.rounds[0].chosen.as_deref(), Some(both.as_slice()));
+        assert_eq!(plan.rounds[0].keep, None);
+        assert_eq!(plan.rounds[1].gate, vec![1.0, 0.0, 0.0]);
+        assert_eq!(
+            plan.rounds[1].chosen.as_deref(),
+            Some(row(0, &[3]).as_slice())
+        );
+        assert_eq!(plan.rounds[1].keep, Some(vec![1.0, 0.0, 1.0]));
+        // The matrix each step reads: the number of its env's events so far.
+        let read = |env: usize| -> Vec<usize> {
+            (0..t)
+                .map(|s| {
+                    (0..3)
+                        .find(|&j| plan.reads[(j * n + env) * t + s] == 1.0)
+                        .expect("one matrix per step")
+                })
+                .collect()
+        };
+        assert_eq!(read(0), vec![0, 0, 1, 1, 2, 2]);
+        assert_eq!(read(1), vec![0, 0, 0, 1, 1, 2]);
+        assert_eq!(read(2), vec![0; 6]);
+        let ones: f32 = plan.reads.iter().sum();
+        assert_eq!(ones as usize, n * t, "exactly one matrix per step and env");
+    }
+
+    /// Resets of an empty matrix (a padded tail: every padded step starts a
+    /// fresh task) change nothing and make no rounds.
+    #[test]
+    fn resets_of_an_empty_matrix_are_no_events() {
+        let reset = |step: i64, keep: &[f32]| HebbianEvent {
+            step,
+            chosen_steps: None,
+            gate: vec![0.0; 2],
+            keep: Some(keep.to_vec()),
+        };
+        let events = vec![
+            reset(1, &[0.0, 1.0]),
+            consolidation(2, &[0.0, 1.0], &[0.0; 10]),
+            reset(3, &[0.0, 0.0]),
+            reset(4, &[0.0, 0.0]),
+        ];
+        let plan = EventRounds::plan(&events, 5, 2);
+        // Env 0: four resets of an empty matrix. Env 1: a consolidation at
+        // 2, emptied at 3, then nothing.
+        assert_eq!(plan.rounds.len(), 2);
+        assert_eq!(plan.rounds[0].gate, vec![0.0, 1.0]);
+        assert_eq!(plan.rounds[1].keep, Some(vec![1.0, 0.0]));
+        let env0: f32 = (0..5).map(|t| plan.reads[t]).sum();
+        assert_eq!(env0, 5.0, "env 0 reads the empty matrix throughout");
+    }
+
+    /// A consolidation gated off for an env (its episode was empty) and a
+    /// task reset that keeps it are no events of that env.
+    #[test]
+    fn gated_off_and_kept_envs_are_untouched() {
+        let events = vec![
+            consolidation(1, &[0.0, 1.0], &[0.0, 0.0, 1.0, 0.0]),
+            HebbianEvent {
+                step: 1,
+                chosen_steps: None,
+                gate: vec![0.0, 0.0],
+                keep: Some(vec![1.0, 1.0]),
+            },
+        ];
+        let plan = EventRounds::plan(&events, 2, 2);
+        assert_eq!(plan.rounds.len(), 1);
+        assert_eq!(plan.rounds[0].gate, vec![0.0, 1.0]);
+        assert_eq!(plan.rounds[0].keep, None);
+        assert_eq!(plan.reads, vec![1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+    }
 }

@@ -674,10 +674,10 @@ impl Model {
                 (Some(mem), Some(ms), Some(q), _) => {
                     if cx.epi_flags[ti] {
                         let ending = cx.epi_end.get(t);
-                        if record && mem.hebbian_enabled() {
-                            events.push(recorded_consolidation(mem, ms, &ending, t, t_len as i64));
+                        let consolidated = mem.consolidate(ms, &ending);
+                        if let (true, Some((chosen, gate))) = (record, &consolidated) {
+                            events.push(recorded_consolidation(chosen, gate, &ms.len, t, t_len));
                         }
-                        mem.consolidate(ms, &ending);
                         if diagnose && mem.hebbian_enabled() {
                             let dims = [1i64, 2];
                             consolidations.push(Tensor::stack(
@@ -695,12 +695,12 @@ impl Model {
                         ms.reset_episode(&(1.0 - &ending));
                     }
                     if cx.task_flags[ti] {
-                        if record && t > 0 {
-                            let keep = cx.keep_task.get(t);
+                        if record && t > 0 && mem.hebbian_enabled() {
+                            let keep = host_floats(&cx.keep_task.get(t));
                             events.push(memory::HebbianEvent {
                                 step: t,
                                 chosen_steps: None,
-                                gate: keep.zeros_like(),
+                                gate: vec![0.0; keep.len()],
                                 keep: Some(keep),
                             });
                         }
@@ -1041,48 +1041,45 @@ struct LevelsPass {
     consolidations: Option<Tensor>,
 }
 
-/// The consolidation about to happen at step `t`, as a Hebbian event over
-/// sequence steps: slot i of an ending episode of length H_e is step t − H_e + i.
+/// A consolidation at step `t` (slots `chosen [N, L]` of the envs with
+/// `gate [N]` = 1, episodes `len [N]` long), as a Hebbian event over
+/// sequence steps: slot i of an ending episode of length H_e is step
+/// t − H_e + i.
 fn recorded_consolidation(
-    mem: &Memory,
-    ms: &memory::MemoryState,
-    ending: &Tensor,
+    chosen: &Tensor,
+    gate: &Tensor,
+    len: &Tensor,
     t: i64,
-    t_len: i64,
+    t_len: usize,
 ) -> memory::HebbianEvent {
-    let chosen = mem.consolidation_mask(ms); // [N, L]
-    let n = chosen.size()[0];
-    let cap = chosen.size()[1];
-    let chosen_host =
-        Vec::<f32>::try_from(chosen.reshape([-1]).to_device(Device::Cpu)).expect("mask");
-    let len_host = Vec::<f32>::try_from(ms.len.to_device(Device::Cpu)).expect("len");
-    let gate_host =
-        Vec::<f32>::try_from((ending * ms.len.gt(0.0).to_kind(Kind::Float)).to_device(Device::Cpu))
-            .expect("gate");
-    let mut steps = vec![0f32; (n * t_len) as usize];
-    for env in 0..n as usize {
-        if gate_host[env] == 0.0 {
+    let cap = chosen.size()[1] as usize;
+    let chosen_host = host_floats(&chosen.reshape([-1]));
+    let len_host = host_floats(len);
+    let gate = host_floats(gate);
+    let mut steps = vec![0f32; gate.len() * t_len];
+    for (env, &g) in gate.iter().enumerate() {
+        if g == 0.0 {
             continue;
         }
         let start = t - len_host[env] as i64;
-        for i in 0..cap as usize {
+        for i in 0..cap {
             let step = start + i as i64;
-            if chosen_host[env * cap as usize + i] > 0.0 && (0..t_len).contains(&step) {
-                steps[env * t_len as usize + step as usize] = 1.0;
+            if chosen_host[env * cap + i] > 0.0 && (0..t_len as i64).contains(&step) {
+                steps[env * t_len + step as usize] = 1.0;
             }
         }
     }
-    let device = ending.device();
     memory::HebbianEvent {
         step: t,
-        chosen_steps: Some(
-            Tensor::from_slice(&steps)
-                .reshape([n, t_len])
-                .to_device(device),
-        ),
-        gate: Tensor::from_slice(&gate_host).to_device(device),
+        chosen_steps: Some(steps),
+        gate,
         keep: None,
     }
+}
+
+/// A float tensor's values on the host.
+fn host_floats(x: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(x.to_kind(Kind::Float).to_device(Device::Cpu)).expect("float tensor")
 }
 
 /// `log π(a)` from logits `[..., 7]` and int64 actions `[...]`.

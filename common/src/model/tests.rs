@@ -195,6 +195,52 @@ fn one_step_and_whole_sequence_paths_agree_across_boundaries() {
     }
 }
 
+/// The learner's two-pass recompute replays the Hebbian events by rank per
+/// env; with every env ending its episodes at other steps (as tasks do once
+/// an agent succeeds) that must still match stepping the memory one step at
+/// a time.
+#[test]
+fn staggered_episode_ends_give_the_same_outputs_as_stepping() {
+    let cfg = ModelConfig::preset("bimrl", 12).expect("bimrl");
+    let mut agent = Agent::new(&cfg, CPU, 5);
+    fit_hebbian_norms(&mut agent);
+    let (t_len, n) = (36, 6);
+    // Env i's episodes are 5 + i steps long (env 5: 10; none exceed the
+    // capacity of 12), so almost every step ends some env's episode.
+    let mut episodes = Vec::new();
+    for i in 0..n {
+        let mut t = 5 + i;
+        while t < t_len {
+            episodes.push((t, i));
+            t += 5 + i;
+        }
+    }
+    let tasks: Vec<(i64, i64)> = (0..n).map(|i| (0, i)).chain([(25, 1)]).collect();
+    let x = inputs(&agent, t_len, n, &episodes, &tasks);
+    let state = agent.model.initial_state(n, CPU);
+    let (seq, _) = agent.model.forward(&x, &state);
+    let mut step_state = agent.model.initial_state(n, CPU);
+    let mut per_step: Vec<Vec<(&'static str, Tensor)>> = Vec::new();
+    for t in 0..t_len {
+        let out = agent
+            .model
+            .act(&mut step_state, &step_of(&x, t), true)
+            .expect("act");
+        per_step.push(outputs_of(&out.output));
+    }
+    for (i, (field, whole)) in outputs_of(&seq).into_iter().enumerate() {
+        let stepped = Tensor::cat(
+            &per_step
+                .iter()
+                .map(|o| o[i].1.shallow_clone())
+                .collect::<Vec<_>>(),
+            0,
+        );
+        let d = max_diff(&whole, &stepped);
+        assert!(d < 1e-5, "{field} differs by {d}");
+    }
+}
+
 /// Moves the Hebbian running statistics away from the identity (mean 0,
 /// variance 1), so the tests exercise the normalisation they configure.
 fn fit_hebbian_norms(agent: &mut Agent) {
