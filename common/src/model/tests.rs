@@ -167,31 +167,39 @@ fn one_step_and_whole_sequence_paths_agree_across_boundaries() {
             &[(9, 0), (20, 0), (5, 1), (22, 1), (12, 2)],
             &[(0, 0), (0, 1), (0, 2), (14, 1), (24, 2)],
         );
-        let state = agent.model.initial_state(n, CPU);
-        let (seq, seq_state) = agent.model.forward(&x, &state);
-        let mut step_state = agent.model.initial_state(n, CPU);
-        let mut per_step: Vec<Vec<(&'static str, Tensor)>> = Vec::new();
-        for t in 0..t_len {
-            let out = agent
-                .model
-                .act(&mut step_state, &step_of(&x, t), true)
-                .expect("act");
-            per_step.push(outputs_of(&out.output));
-        }
-        for (i, (field, whole)) in outputs_of(&seq).into_iter().enumerate() {
-            let stepped = Tensor::cat(
-                &per_step
-                    .iter()
-                    .map(|o| o[i].1.shallow_clone())
-                    .collect::<Vec<_>>(),
-                0,
-            );
-            let d = max_diff(&whole, &stepped);
-            assert!(d < 1e-5, "{name}: {field} differs by {d}");
-        }
-        for (a, b) in seq_state.tensors().into_iter().zip(step_state.tensors()) {
-            assert!(max_diff(a, b) < 1e-5, "{name}: final states differ");
-        }
+        assert_sequence_matches_stepping(&agent, &x, name);
+    }
+}
+
+/// `forward` over the whole of `x` and `act` one step at a time give the
+/// same outputs and final states within 1e-5.
+fn assert_sequence_matches_stepping(agent: &Agent, x: &SequenceInputs, name: &str) {
+    let size = x.images.size();
+    let (t_len, n) = (size[0], size[1]);
+    let state = agent.model.initial_state(n, CPU);
+    let (seq, seq_state) = agent.model.forward(x, &state);
+    let mut step_state = agent.model.initial_state(n, CPU);
+    let mut per_step: Vec<Vec<(&'static str, Tensor)>> = Vec::new();
+    for t in 0..t_len {
+        let out = agent
+            .model
+            .act(&mut step_state, &step_of(x, t), true)
+            .expect("act");
+        per_step.push(outputs_of(&out.output));
+    }
+    for (i, (field, whole)) in outputs_of(&seq).into_iter().enumerate() {
+        let stepped = Tensor::cat(
+            &per_step
+                .iter()
+                .map(|o| o[i].1.shallow_clone())
+                .collect::<Vec<_>>(),
+            0,
+        );
+        let d = max_diff(&whole, &stepped);
+        assert!(d < 1e-5, "{name}: {field} differs by {d}");
+    }
+    for (a, b) in seq_state.tensors().into_iter().zip(step_state.tensors()) {
+        assert!(max_diff(a, b) < 1e-5, "{name}: final states differ");
     }
 }
 
@@ -217,28 +225,7 @@ fn staggered_episode_ends_give_the_same_outputs_as_stepping() {
     }
     let tasks: Vec<(i64, i64)> = (0..n).map(|i| (0, i)).chain([(25, 1)]).collect();
     let x = inputs(&agent, t_len, n, &episodes, &tasks);
-    let state = agent.model.initial_state(n, CPU);
-    let (seq, _) = agent.model.forward(&x, &state);
-    let mut step_state = agent.model.initial_state(n, CPU);
-    let mut per_step: Vec<Vec<(&'static str, Tensor)>> = Vec::new();
-    for t in 0..t_len {
-        let out = agent
-            .model
-            .act(&mut step_state, &step_of(&x, t), true)
-            .expect("act");
-        per_step.push(outputs_of(&out.output));
-    }
-    for (i, (field, whole)) in outputs_of(&seq).into_iter().enumerate() {
-        let stepped = Tensor::cat(
-            &per_step
-                .iter()
-                .map(|o| o[i].1.shallow_clone())
-                .collect::<Vec<_>>(),
-            0,
-        );
-        let d = max_diff(&whole, &stepped);
-        assert!(d < 1e-5, "{field} differs by {d}");
-    }
+    assert_sequence_matches_stepping(&agent, &x, "bimrl, staggered");
 }
 
 /// Moves the Hebbian running statistics away from the identity (mean 0,
