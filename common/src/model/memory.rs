@@ -548,7 +548,8 @@ impl Memory {
             matrices.push(w.shallow_clone());
             flags.push(written.shallow_clone());
         }
-        // [R+1, N, T]: 1 where a step reads the matrix after R events.
+        // [R+1, N, T]: at [j, n, t] 1 where env n's step t reads the matrix
+        // after j of its events.
         let reads = to_device(&plan.reads, &[plan.rounds.len() as i64 + 1, n, t_len]);
         let raw = (query.unsqueeze(0).matmul(&Tensor::stack(&matrices, 0)) * reads.unsqueeze(3))
             .sum_dim_intlist(0, false, Kind::Float) // [N, T, V]
@@ -841,7 +842,7 @@ impl Memory {
 /// A change of the Hebbian matrix at the start of `step` (for
 /// [`Memory::hebbian_tokens`]), recorded on the host by a pass that replays
 /// the memory step by step.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Debug)]
 pub struct HebbianEvent {
     /// The step at whose start it happens.
     pub step: i64,

@@ -678,7 +678,7 @@ impl Model {
                         if let (true, Some((chosen, gate))) = (record, &consolidated) {
                             events.push(recorded_consolidation(chosen, gate, &ms.len, t, t_len));
                         }
-                        if diagnose && mem.hebbian_enabled() {
+                        if diagnose && consolidated.is_some() {
                             let dims = [1i64, 2];
                             consolidations.push(Tensor::stack(
                                 &[
