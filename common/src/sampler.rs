@@ -53,6 +53,36 @@ impl SeedStream {
 /// Seeds at or above this are never used for training.
 pub const EVAL_SEED_BASE: u64 = 1 << 48;
 
+/// When a round stops starting tasks. Either way every task it starts is
+/// played to its end, so a round's tasks are a prefix of the seed stream,
+/// whatever their lengths: a budget never favours short tasks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RoundBudget {
+    /// Start exactly this many tasks.
+    Tasks(usize),
+    /// Start tasks while the round has played fewer frames than this; the
+    /// tasks in flight when it is reached still finish, so a round plays at
+    /// least this many frames (more by what those tasks had left).
+    Frames(usize),
+}
+
+impl From<usize> for RoundBudget {
+    fn from(n_tasks: usize) -> RoundBudget {
+        RoundBudget::Tasks(n_tasks)
+    }
+}
+
+impl RoundBudget {
+    /// Whether a round that has started `started` tasks and played `frames`
+    /// frames may start another.
+    pub fn allows_another(self, started: usize, frames: usize) -> bool {
+        match self {
+            RoundBudget::Tasks(n) => started < n,
+            RoundBudget::Frames(f) => frames < f,
+        }
+    }
+}
+
 /// A task being recorded in one slot.
 #[derive(Debug)]
 struct Recording {
@@ -179,19 +209,20 @@ impl Sampler {
         });
     }
 
-    /// Plays until `n_tasks` tasks have finished with `model` (version
-    /// `version`), handing each to `on_task` as it finishes. Slots start new
-    /// tasks only while fewer than `n_tasks` have been started in this round.
-    /// Returns the frames played; a step whose logits are non-finite ends
-    /// the round with an error (its unfinished tasks are dropped).
+    /// Plays a round with `model` (version `version`), handing each task to
+    /// `on_task` as it finishes. Slots start new tasks while `budget` allows
+    /// (a task count: exactly that many), and the round ends when every
+    /// started task has finished. Returns the frames played; a step whose
+    /// logits are non-finite ends the round with an error (its unfinished
+    /// tasks are dropped).
     pub fn run_round(
         &mut self,
         model: &Model,
         version: PolicyVersion,
-        n_tasks: usize,
+        budget: impl Into<RoundBudget>,
         on_task: impl FnMut(TaskTrajectory),
     ) -> Result<usize, SampleError> {
-        self.run_round_until(model, version, n_tasks, on_task, &AtomicBool::new(false))
+        self.run_round_until(model, version, budget, on_task, &AtomicBool::new(false))
     }
 
     /// [`Sampler::run_round`] that also ends, within one step, once `cancel`
@@ -202,16 +233,17 @@ impl Sampler {
         &mut self,
         model: &Model,
         version: PolicyVersion,
-        n_tasks: usize,
+        budget: impl Into<RoundBudget>,
         mut on_task: impl FnMut(TaskTrajectory),
         cancel: &AtomicBool,
     ) -> Result<usize, SampleError> {
+        let budget = budget.into();
         let n = self.num_envs();
         let mut started = 0;
         let mut finished = 0;
         let mut frames = 0;
         for slot in 0..n {
-            if started < n_tasks {
+            if budget.allows_another(started, frames) {
                 self.start_task(slot, version);
                 started += 1;
             }
@@ -225,7 +257,9 @@ impl Sampler {
         let mut next_obs = vec![0f32; n * OBS_DIM as usize];
         // The weights stay fixed for the round: derive the fused ones once.
         let prepared = tch::no_grad(|| model.prepare(n as i64, self.device));
-        while finished < n_tasks {
+        // A slot whose task ends starts the next at once if the budget
+        // allows, so no task in flight means the budget is spent.
+        while finished < started {
             if cancel.load(Ordering::Relaxed) {
                 self.abandon();
                 break;
@@ -360,7 +394,7 @@ impl Sampler {
                         finished += 1;
                         on_task(rec.traj);
                     }
-                    if started < n_tasks {
+                    if budget.allows_another(started, frames) {
                         self.start_task(slot, version);
                         started += 1;
                     }
@@ -539,5 +573,77 @@ mod tests {
             assert_eq!(terminal, 3, "seed {}", task.seed);
         }
         assert_eq!(boundaries, 8);
+    }
+
+    /// A frame budget stops starting tasks once the round has played that
+    /// many frames and finishes every task it started: the tasks are the
+    /// next seeds of the stream, in order, whatever their lengths; they hold
+    /// at least the budget, and taking away the tasks that were in flight
+    /// when it was reached (at most one per slot) leaves less than it.
+    #[test]
+    fn a_frame_budget_finishes_every_task_it_starts() {
+        let spec = lookup("MiniGrid-Empty-5x5-v0").expect("env");
+        let cfg = ModelConfig::preset("rl2", i64::from(spec.max_steps)).expect("preset");
+        let agent = Agent::new(&cfg, Device::Cpu, 3);
+        let episodes = 2;
+        let horizon = episodes * spec.max_steps as usize;
+        for (num_envs, budget) in [(1, 3 * horizon / 2), (3, 2 * horizon + 1)] {
+            let mut sampler = Sampler::new(
+                &agent.model,
+                spec,
+                episodes,
+                num_envs,
+                SeedStream::training(7, 1),
+                Device::Cpu,
+            );
+            let mut tasks = Vec::new();
+            let frames = sampler
+                .run_round(&agent.model, 0, RoundBudget::Frames(budget), |t| {
+                    tasks.push(t)
+                })
+                .expect("round");
+            let lens: Vec<usize> = tasks.iter().map(TaskTrajectory::len).collect();
+            assert_eq!(frames, lens.iter().sum::<usize>(), "{num_envs} slots");
+            assert!(
+                frames >= budget,
+                "{frames} < {budget} with {num_envs} slots"
+            );
+            // No task is longer than H+, so the budget takes this many.
+            assert!(tasks.len() >= budget.div_ceil(horizon), "{lens:?}");
+            let before: usize = lens[..lens.len().saturating_sub(num_envs)].iter().sum();
+            assert!(before < budget, "{lens:?}: a task started past the budget");
+            let mut seeds: Vec<u64> = tasks.iter().map(|t| t.seed).collect();
+            seeds.sort_unstable();
+            let want: Vec<u64> = (7..7 + tasks.len() as u64).collect();
+            assert_eq!(seeds, want, "{num_envs} slots");
+            assert_eq!(sampler.seeds().next, 7 + tasks.len() as u64);
+            assert!(tasks.iter().all(|t| t.episodes == episodes as u32));
+        }
+    }
+
+    #[test]
+    fn a_task_budget_plays_exactly_that_many_tasks() {
+        let spec = lookup("MiniGrid-Empty-5x5-v0").expect("env");
+        let cfg = ModelConfig::preset("rl2", i64::from(spec.max_steps)).expect("preset");
+        let agent = Agent::new(&cfg, Device::Cpu, 3);
+        let mut sampler = Sampler::new(
+            &agent.model,
+            spec,
+            2,
+            3,
+            SeedStream::training(0, 1),
+            Device::Cpu,
+        );
+        for n in [1, 5] {
+            let mut count = 0;
+            sampler
+                .run_round(&agent.model, 0, n, |_| count += 1)
+                .expect("round");
+            assert_eq!(count, n);
+        }
+        assert_eq!(sampler.seeds().next, 6);
+        assert!(RoundBudget::Frames(10).allows_another(100, 9));
+        assert!(!RoundBudget::Frames(10).allows_another(0, 10));
+        assert!(!RoundBudget::Tasks(0).allows_another(0, 0));
     }
 }

@@ -87,6 +87,11 @@ pub struct CheckpointMeta {
     pub updates: u64,
     /// Frames trained on.
     pub frames: u64,
+    /// Tasks trained on (absent in checkpoints written before update
+    /// budgets in frames existed: those runs took `tasks_per_update` tasks
+    /// per update).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tasks: Option<u64>,
     /// State of the learner's SplitMix64 stream.
     pub rng_state: u64,
     /// CRC-32 of every other file of the checkpoint, by file name (absent in
@@ -240,6 +245,7 @@ pub fn save(
         run_id: run_id.to_owned(),
         updates: learner.updates,
         frames: learner.frames,
+        tasks: Some(learner.tasks),
         rng_state: learner.rng.state(),
         checksums,
     };
@@ -468,6 +474,9 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<CheckpointMeta, Checkpo
     }
     learner.updates = meta.updates;
     learner.frames = meta.frames;
+    learner.tasks = meta
+        .tasks
+        .unwrap_or(meta.updates * learner.cfg.sampler.tasks_per_update as u64);
     learner.rng = SplitMix64::from_state(meta.rng_state);
     // Learning rates follow the restored update count, not update 0.
     learner.apply_schedules();

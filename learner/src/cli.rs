@@ -387,11 +387,11 @@ fn run_in_process(args: &Args) -> Result<()> {
     let device = common::edge::parse_device(&args.device)?;
     let run_dir = run_dir(args, &cfg);
     common::outln!(
-        "training {} on {} in-process for {} frames ({} tasks of {} episodes per update), run dir {}",
+        "training {} on {} in-process for {} frames (per update {}, of {} episodes each), run dir {}",
         cfg.run.variant,
         cfg.run.env_id,
         cfg.run.total_frames,
-        cfg.sampler.tasks_per_update,
+        cfg.update_size(),
         cfg.run.episodes_per_task,
         run_dir.display()
     );
@@ -463,7 +463,7 @@ fn serve(
         variant = %cfg.run.variant,
         env = %cfg.run.env_id,
         total_frames = cfg.run.total_frames,
-        tasks_per_update = cfg.sampler.tasks_per_update,
+        update = %cfg.update_size(),
         run_dir = %run_dir.display(),
         "starting the distributed learner"
     );

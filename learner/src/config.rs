@@ -34,10 +34,32 @@ pub struct RunConfig {
 pub struct SamplerConfig {
     /// Env slots stepped in one batched forward (in-process trainer).
     pub num_envs: usize,
-    /// Complete tasks per PPO update.
+    /// Complete tasks per PPO update (with `update_budget = "frames"`: the
+    /// update's size in tasks of the full horizon H+).
     pub tasks_per_update: usize,
+    /// What fixes an update's size (absent in configs written before it
+    /// existed: those runs counted tasks).
+    #[serde(default)]
+    pub update_budget: UpdateBudget,
     /// k of the k-th nearest memory key in the newness measure α.
     pub newness_k: i64,
+}
+
+/// What fixes the size of an update.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UpdateBudget {
+    /// Exactly `tasks_per_update` complete tasks. As an agent learns its
+    /// tasks get shorter, so its updates hold fewer frames and a frame
+    /// budget takes more (op-bound: about as costly) updates.
+    #[default]
+    Tasks,
+    /// Complete tasks until they hold `tasks_per_update` × H+ frames (every
+    /// task started is finished; a round may overshoot by what its last
+    /// tasks had left). The authors' rollouts are a fixed number of frames
+    /// (16 processes × H+); when every task runs to its horizon this is
+    /// exactly `tasks_per_update` tasks.
+    Frames,
 }
 
 /// PPO over whole tasks.
@@ -401,6 +423,30 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// When an update's round (in-process) or collection (distributed)
+    /// stops taking tasks.
+    pub fn round_budget(&self) -> common::sampler::RoundBudget {
+        use common::sampler::RoundBudget;
+        match self.sampler.update_budget {
+            UpdateBudget::Tasks => RoundBudget::Tasks(self.sampler.tasks_per_update),
+            UpdateBudget::Frames => {
+                RoundBudget::Frames(self.sampler.tasks_per_update * self.horizon())
+            }
+        }
+    }
+
+    /// An update's size in words, for progress output.
+    pub fn update_size(&self) -> String {
+        let n = self.sampler.tasks_per_update;
+        match self.sampler.update_budget {
+            UpdateBudget::Tasks => format!("{n} tasks"),
+            UpdateBudget::Frames => {
+                let h = self.horizon();
+                format!("tasks until {} frames ({n} x H+ {h})", n * h)
+            }
+        }
+    }
+
     /// Task horizon H+ of this run.
     pub fn horizon(&self) -> usize {
         let spec = minigrid::lookup(&self.run.env_id).expect("validated env id");
@@ -545,6 +591,36 @@ mod tests {
             .decoders
             .expect("decoders");
         assert_eq!((d.n_step, d.value_n_step), (0, 2));
+    }
+
+    #[test]
+    fn an_update_budget_in_frames_is_tasks_per_update_horizons() {
+        use common::sampler::RoundBudget;
+        let cfg = TrainConfig::for_variant("bimrl").expect("defaults");
+        assert_eq!(cfg.sampler.update_budget, UpdateBudget::Tasks);
+        assert_eq!(cfg.round_budget(), RoundBudget::Tasks(64));
+        let frames = TrainConfig::resolve(
+            "bimrl",
+            Some("[run]\nenv_id = \"MiniGrid-KeyCorridorS3R1-v0\"\n[sampler]\nupdate_budget = \"frames\"\n"),
+        )
+        .expect("frames");
+        // H+ = 4 episodes x 270 steps.
+        assert_eq!(frames.round_budget(), RoundBudget::Frames(64 * 1080));
+        assert_eq!(
+            frames.update_size(),
+            "tasks until 69120 frames (64 x H+ 1080)"
+        );
+        let err = TrainConfig::resolve("bimrl", Some("[sampler]\nupdate_budget = \"steps\"\n"))
+            .expect_err("unknown budget");
+        assert!(err.to_string().contains("update_budget"), "{err}");
+        // A config saved before the field existed reads as counting tasks.
+        let mut old: toml::Table = toml::from_str(&cfg.to_toml()).expect("toml");
+        old["sampler"]
+            .as_table_mut()
+            .expect("sampler table")
+            .remove("update_budget");
+        let back: TrainConfig = toml::Value::Table(old).try_into().expect("old config");
+        assert_eq!(back, cfg);
     }
 
     #[test]

@@ -30,6 +30,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 use common::model::Agent;
+use common::sampler::RoundBudget;
 use tch::Device;
 use tokio::net::TcpListener;
 use tokio::runtime::Handle;
@@ -416,9 +417,11 @@ impl Trainer {
         *self.stop.borrow()
     }
 
-    /// Fills `tasks` up to `n` from the queue; false when a stop came first.
-    fn collect(&mut self, n: usize, tasks: &mut Vec<Submitted>) -> Result<bool> {
-        while tasks.len() < n {
+    /// Fills the empty `tasks` from the queue until `budget` is met; false
+    /// when a stop came first.
+    fn collect(&mut self, budget: RoundBudget, tasks: &mut Vec<Submitted>) -> Result<bool> {
+        let mut frames = 0;
+        while budget.allows_another(tasks.len(), frames) {
             if self.stopping() {
                 return Ok(false);
             }
@@ -427,7 +430,10 @@ impl Trainer {
                 .handle
                 .block_on(async { tokio::time::timeout(RECV_POLL, rx.recv()).await })
             {
-                Ok(Some(submitted)) => tasks.push(submitted),
+                Ok(Some(submitted)) => {
+                    frames += submitted.trajectory.len();
+                    tasks.push(submitted);
+                }
                 // A stop closes the service, and with it the queue, maybe
                 // before this loop saw the flag: that is a normal shutdown.
                 Ok(None) if self.stopping() => return Ok(false),
@@ -471,7 +477,7 @@ impl Trainer {
         while learner.frames < cfg.run.total_frames {
             submitted.clear();
             let started = Instant::now();
-            let complete = self.collect(cfg.sampler.tasks_per_update, &mut submitted)?;
+            let complete = self.collect(cfg.round_budget(), &mut submitted)?;
             times.receive += started.elapsed().as_secs_f64();
             if !complete {
                 break;

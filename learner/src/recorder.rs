@@ -522,4 +522,54 @@ mod tests {
         assert_eq!(final_rows, ["3", "3"]);
         std::fs::remove_dir_all(&dir).ok();
     }
+
+    /// Under `update_budget = "frames"` every update holds at least
+    /// `tasks_per_update` × H+ frames, and the task counter that places the
+    /// training seeds after a resume goes on from the checkpoint.
+    #[test]
+    fn an_update_under_a_frame_budget_holds_its_frames_and_resumes_its_task_count() {
+        let dir = std::env::temp_dir().join(format!("bimrl-frame-budget-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let opts = InProcessOptions {
+            resume: true,
+            checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+        };
+        let cfg = |frames| {
+            let mut cfg = tiny(frames);
+            cfg.sampler.update_budget = crate::config::UpdateBudget::Frames;
+            cfg
+        };
+        let budget = 2 * cfg(0).horizon() as u64;
+        let first =
+            train_in_process(cfg(2 * budget), &dir, Device::Cpu, &opts, |_| {}).expect("run");
+        let n = first.updates;
+        assert!(n >= 2, "{n} updates");
+        std::fs::remove_dir_all(checkpoint::checkpoint_dir(&dir, n)).expect("rm");
+        std::fs::remove_file(dir.join(FINAL_EVAL_FILE)).expect("rm");
+        let again = train_in_process(cfg(first.frames + budget), &dir, Device::Cpu, &opts, |_| {})
+            .expect("resumed run");
+        let ints = |name| -> Vec<u64> {
+            column(&dir.join("metrics.csv"), name)
+                .iter()
+                .map(|v| v.parse::<f64>().expect("number") as u64)
+                .collect()
+        };
+        let (frames, tasks) = (ints("frames"), ints("tasks"));
+        assert_eq!(frames.len() as u64, again.updates);
+        let mut before = 0;
+        for (f, t) in frames.iter().zip(&tasks) {
+            assert!(
+                f - before >= budget,
+                "an update of {} frames < {budget}",
+                f - before
+            );
+            assert!(*t >= 2, "{t} tasks");
+            before = *f;
+        }
+        let (_, newest) = checkpoint::list(&dir).pop().expect("a checkpoint");
+        let meta = checkpoint::read_meta(&newest).expect("meta");
+        assert_eq!(meta.updates, again.updates);
+        assert_eq!(meta.tasks, Some(tasks.iter().sum()));
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

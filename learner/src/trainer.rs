@@ -52,7 +52,7 @@ pub struct TrainSummary {
 /// The `metrics.csv` columns read from an update's statistics: (column,
 /// stats key). Tools rely on these names; a column is NaN where the variant
 /// has no such part or the update did not measure it.
-pub const STAT_COLUMNS: [(&str, &str); 41] = [
+pub const STAT_COLUMNS: [(&str, &str); 42] = [
     ("loss_total", "losses/total"),
     ("loss_policy", "losses/policy"),
     ("loss_value", "losses/value"),
@@ -88,6 +88,7 @@ pub const STAT_COLUMNS: [(&str, &str); 41] = [
     ("lr_policy", "optim/lr_policy"),
     ("lr_model", "optim/lr_model"),
     ("updates_skipped", "guard/skipped_total"),
+    ("tasks", "batch/tasks"),
     ("share_policy", "share/policy"),
     ("share_value", "share/value"),
     ("share_entropy", "share/entropy"),
@@ -158,7 +159,7 @@ impl Default for InProcessOptions {
 /// Trains `cfg` in this process, writing into `run_dir` (created). `log`
 /// receives one progress line per update. With `opts.resume` it continues
 /// from the newest checkpoint: the training seeds go on where they stopped
-/// (each update consumes `tasks_per_update` of them), the CSVs are appended.
+/// (after the tasks trained on, one seed each), the CSVs are appended.
 pub fn train_in_process(
     cfg: TrainConfig,
     run_dir: &Path,
@@ -190,14 +191,13 @@ pub fn train_in_process(
         &run_id,
         opts.checkpoints.clone(),
     )?;
-    let per_update = cfg.sampler.tasks_per_update as u64;
     let mut sampler = Sampler::new(
         &learner.agent.model,
         spec,
         cfg.run.episodes_per_task,
         cfg.sampler.num_envs,
         SeedStream {
-            next: learner.updates * per_update,
+            next: learner.tasks,
             stride: 1,
         },
         device,
@@ -208,12 +208,9 @@ pub fn train_in_process(
     while learner.frames < cfg.run.total_frames {
         let mut tasks = Vec::with_capacity(cfg.sampler.tasks_per_update);
         let version = learner.version();
-        let played = sampler.run_round(
-            &learner.agent.model,
-            version,
-            cfg.sampler.tasks_per_update,
-            |t| tasks.push(t),
-        );
+        let played = sampler.run_round(&learner.agent.model, version, cfg.round_budget(), |t| {
+            tasks.push(t)
+        });
         if let Err(err) = played {
             return Err(post_mortem(&learner, run_dir, err.into()));
         }

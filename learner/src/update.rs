@@ -58,6 +58,9 @@ pub struct Learner {
     pub updates: u64,
     /// Frames consumed.
     pub frames: u64,
+    /// Tasks consumed (the in-process trainer's training seeds go on from
+    /// here after a resume).
+    pub tasks: u64,
     /// Recent complete tasks for VAE batches.
     pub buffer: TaskBuffer,
     /// Subsampling and shuffling stream.
@@ -237,6 +240,7 @@ impl Learner {
             opt_heads,
             updates: 0,
             frames: 0,
+            tasks: 0,
             buffer,
             rng,
             skipped: BTreeMap::new(),
@@ -594,6 +598,7 @@ impl Learner {
         stats.insert("optim/lr_policy", self.opt.lr(GROUP_POLICY));
         stats.insert("optim/lr_model", self.opt.lr(GROUP_MODEL));
         stats.insert("guard/skipped_total", self.skipped_total() as f64);
+        stats.insert("batch/tasks", tasks.len() as f64);
         // Running statistics move only here, between updates (the model's
         // invariant: acting and recomputing never change them).
         self.update_normalizers(&batch, &out0);
@@ -602,6 +607,7 @@ impl Learner {
         }
         self.updates += 1;
         self.frames += batch.frames() as u64;
+        self.tasks += tasks.len() as u64;
         self.apply_schedules();
         self.lap("normalisers, buffer");
         stats

@@ -4,7 +4,8 @@
 # (once in a short run) one is SIGSTOPped for 60 s, and the learner is
 # SIGTERMed and resumed once (at 40% of the run; at 60 s in runs under 10
 # minutes, so the resumed learner lives long enough to settle). Every 10 s the
-# learner's RSS and open file descriptors are sampled with its metrics.
+# learner's metrics are sampled, and every second its RSS and open file
+# descriptors.
 #
 # Pass:
 #   - RSS growth after warm-up < 5% (in the resumed learner: the floor, the
@@ -27,7 +28,7 @@
 #     bimrl_frames_total equals the sum of the task lengths in the run's
 #     tasks.csv (one row per trained task) and metrics.csv's last frames, and
 #     no (actor, incarnation, sequence) is in tasks.csv twice.
-# Prints a summary table and writes the 10 s series as CSV.
+# Prints a summary table and writes the series (1 s; metrics every 10 s) as CSV.
 #
 # Usage: tests/drills/soak.sh [--minutes N] [--csv FILE] [--variant V]
 #   (default 30 minutes, BIMRL on MiniGrid-Empty-5x5-v0 with small updates;
@@ -113,11 +114,14 @@ t0=$(date +%s)
 while true; do
     now=$(($(date +%s) - t0))
     ((now >= total)) && break
-    # Sample (every 10 s).
+    # RSS and descriptors every second, the metrics every 10 s. The floor
+    # needs samples between updates: at one sample per 10 s a 45 s window
+    # holds 4-5, and on a busy machine (an update taking most of 10 s) all of
+    # them can fall inside updates, which reads as growth.
+    rss=$(awk '/^VmRSS/ { print $2 }' "/proc/$learner_pid/status" 2>/dev/null || echo "")
+    fds=$(find "/proc/$learner_pid/fd" -mindepth 1 -maxdepth 1 2>/dev/null | wc -l)
     if ((now >= next_sample)); then
         next_sample=$((now + 10))
-        rss=$(awk '/^VmRSS/ { print $2 }' "/proc/$learner_pid/status" 2>/dev/null || echo "")
-        fds=$(find "/proc/$learner_pid/fd" -mindepth 1 -maxdepth 1 2>/dev/null | wc -l)
         m=$(metrics)
         v=$(pick bimrl_policy_version <<<"$m")
         echo "$now,$learner_pid,$rss,$fds,$(pick bimrl_frames_total <<<"$m"),$v,$(pick bimrl_actors_connected <<<"$m")" >>"$series"
@@ -125,6 +129,8 @@ while true; do
             ((v >= last_version)) || fail "policy version went down: $last_version -> $v"
             last_version=$v
         fi
+    else
+        echo "$now,$learner_pid,$rss,$fds,,," >>"$series"
     fi
     # An actor SIGKILLed and restarted every ~45 s (not the stopped one).
     if ((now >= next_kill)); then

@@ -77,9 +77,10 @@ fn save_then_load_restores_weights_optimisers_counters_and_buffer() {
         let meta = load(&path, &mut fresh).expect("loads");
         assert_eq!(meta.run_id, "run-1");
         assert_eq!(
-            (fresh.updates, fresh.frames),
-            (learner.updates, learner.frames)
+            (fresh.updates, fresh.frames, fresh.tasks),
+            (learner.updates, learner.frames, learner.tasks)
         );
+        assert_eq!(fresh.tasks, 2);
         assert!(fresh.frames > 0);
         assert_eq!(fresh.rng.state(), learner.rng.state());
         assert_eq!(vs_values(&fresh.agent.vs), vs_values(&learner.agent.vs));
@@ -109,6 +110,24 @@ fn save_then_load_restores_weights_optimisers_counters_and_buffer() {
         longer.eval.tasks += 1;
         let mut resumed = Learner::new(longer, Device::Cpu).expect("learner");
         load(&path, &mut resumed).expect("a longer run resumes");
+        let mut frames = cfg.clone();
+        frames.sampler.update_budget = learner::config::UpdateBudget::Frames;
+        let mut budget = Learner::new(frames, Device::Cpu).expect("learner");
+        let err = load(&path, &mut budget).unwrap_err().to_string();
+        assert!(
+            err.contains("sampler.update_budget = \"tasks\" (now \"frames\")"),
+            "{err}"
+        );
+        // Checkpoints from before the task counter: tasks_per_update per update.
+        let meta_path = path.join("meta.json");
+        let text = std::fs::read_to_string(&meta_path).expect("meta");
+        let mut json: serde_json::Value = serde_json::from_str(&text).expect("json");
+        json.as_object_mut().expect("object").remove("tasks");
+        std::fs::write(&meta_path, json.to_string()).expect("write meta");
+        let mut old = Learner::new(cfg.clone(), Device::Cpu).expect("learner");
+        old.tasks = 99;
+        let meta = load(&path, &mut old).expect("an old checkpoint loads");
+        assert_eq!((meta.tasks, old.tasks), (None, 2));
         let mut other = cfg.clone();
         other.ppo.epochs += 1;
         other.ppo.clip = 0.2;

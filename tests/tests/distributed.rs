@@ -285,11 +285,18 @@ fn learner_and_actor_run_in_process_and_stop_on_their_shutdown_futures() {
     let _turn = serial();
     let dir = scratch("in-process");
     let run_dir = dir.join("run");
-    let args = std::iter::once("learner".to_owned()).chain(learner_args(
-        &dir,
-        0,
-        &["--checkpoint-every", "0"],
-    ));
+    let args = learner_args(&dir, 0, &["--checkpoint-every", "0"]);
+    // This run sizes its updates in frames: 4 tasks' horizons (4 x 100
+    // steps each), in as many tasks as that takes.
+    std::fs::write(
+        dir.join("tiny.toml"),
+        TINY.replace(
+            "tasks_per_update = 4\n",
+            "tasks_per_update = 4\nupdate_budget = \"frames\"\n",
+        ),
+    )
+    .expect("config");
+    let args = std::iter::once("learner".to_owned()).chain(args);
     let args = learner::Args::try_parse_from(args).expect("learner args");
     let (stop_learner, stopped) = tokio::sync::oneshot::channel::<()>();
     let learner = std::thread::spawn(move || {
@@ -341,6 +348,27 @@ fn learner_and_actor_run_in_process_and_stop_on_their_shutdown_futures() {
         saved >= 2 && meta.updates == saved && meta.frames > 0,
         "{meta:?}"
     );
+    let text = std::fs::read_to_string(run_dir.join("metrics.csv")).expect("metrics.csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |name| header.iter().position(|c| *c == name).expect("column");
+    let (frames, tasks) = (col("frames"), col("tasks"));
+    let mut before = 0.0;
+    let mut total_tasks = 0.0;
+    for line in lines {
+        let cells: Vec<f64> = line
+            .split(',')
+            .map(|c| c.parse().unwrap_or(f64::NAN))
+            .collect();
+        assert!(
+            cells[frames] - before >= 1600.0,
+            "an update under 4 x 400 frames: {line}"
+        );
+        assert!(cells[tasks] >= 4.0, "{line}");
+        before = cells[frames];
+        total_tasks += cells[tasks];
+    }
+    assert_eq!(meta.tasks, Some(total_tasks as u64));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
