@@ -53,16 +53,22 @@ impl SeedStream {
 /// Seeds at or above this are never used for training.
 pub const EVAL_SEED_BASE: u64 = 1 << 48;
 
-/// When a round stops starting tasks. Either way every task it starts is
-/// played to its end, so a round's tasks are a prefix of the seed stream,
-/// whatever their lengths: a budget never favours short tasks.
+/// How much a round (or an update's collection) takes. Every task a round
+/// starts is played to its end, so its tasks are a prefix of the seed
+/// stream whatever their lengths: a budget never favours short tasks.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RoundBudget {
-    /// Start exactly this many tasks.
+    /// Exactly this many tasks.
     Tasks(usize),
-    /// Start tasks while the round has played fewer frames than this; the
-    /// tasks in flight when it is reached still finish, so a round plays at
-    /// least this many frames (more by what those tasks had left).
+    /// About this many frames. A round starts a task while the frames its
+    /// started tasks are expected to hold, plus the new one's, stay within
+    /// it: a finished task counts its length, one in flight what it has
+    /// played or, if more, the mean length of the round's finished tasks
+    /// (the horizon H+ before any has finished), as does the new one. So
+    /// the slots stay busy until the end, and where every task runs to its
+    /// horizon a budget of k·H+ is exactly k tasks; with shorter tasks the
+    /// round ends within a task or so of the budget, and it never has fewer
+    /// than budget / H+ tasks.
     Frames(usize),
 }
 
@@ -73,14 +79,23 @@ impl From<usize> for RoundBudget {
 }
 
 impl RoundBudget {
-    /// Whether a round that has started `started` tasks and played `frames`
-    /// frames may start another.
-    pub fn allows_another(self, started: usize, frames: usize) -> bool {
+    /// Whether `tasks` whole tasks of `frames` frames in all meet it (a
+    /// learner collecting finished tasks: it stops at the first task that
+    /// reaches the budget).
+    pub fn met_by(self, tasks: usize, frames: usize) -> bool {
         match self {
-            RoundBudget::Tasks(n) => started < n,
-            RoundBudget::Frames(f) => frames < f,
+            RoundBudget::Tasks(n) => tasks >= n,
+            RoundBudget::Frames(f) => frames >= f,
         }
     }
+}
+
+/// What a round has done so far, for its start decisions.
+#[derive(Clone, Copy, Debug, Default)]
+struct RoundTally {
+    started: usize,
+    finished: usize,
+    finished_frames: usize,
 }
 
 /// A task being recorded in one slot.
@@ -182,6 +197,30 @@ impl Sampler {
         self.recordings.iter_mut().for_each(|r| *r = None);
     }
 
+    /// Whether a round at `tally` under `budget` starts another task.
+    fn may_start(&self, budget: RoundBudget, tally: RoundTally) -> bool {
+        match budget {
+            RoundBudget::Tasks(n) => tally.started < n,
+            RoundBudget::Frames(_) if tally.started == 0 => true,
+            RoundBudget::Frames(f) => {
+                let mean = if tally.finished == 0 {
+                    self.tasks
+                        .first()
+                        .map_or(0, |t| t.episodes_per_task() * self.spec.max_steps as usize)
+                } else {
+                    tally.finished_frames.div_ceil(tally.finished)
+                };
+                let in_flight: usize = self
+                    .recordings
+                    .iter()
+                    .flatten()
+                    .map(|rec| rec.traj.actions.len().max(mean))
+                    .sum();
+                tally.finished_frames + in_flight + mean <= f
+            }
+        }
+    }
+
     fn start_task(&mut self, slot: usize, version: PolicyVersion) {
         let seed = self.seeds.take();
         self.tasks[slot].reset_task(seed);
@@ -239,13 +278,12 @@ impl Sampler {
     ) -> Result<usize, SampleError> {
         let budget = budget.into();
         let n = self.num_envs();
-        let mut started = 0;
-        let mut finished = 0;
+        let mut tally = RoundTally::default();
         let mut frames = 0;
         for slot in 0..n {
-            if budget.allows_another(started, frames) {
+            if self.may_start(budget, tally) {
                 self.start_task(slot, version);
-                started += 1;
+                tally.started += 1;
             }
         }
         let opts = (Kind::Float, self.device);
@@ -259,7 +297,7 @@ impl Sampler {
         let prepared = tch::no_grad(|| model.prepare(n as i64, self.device));
         // A slot whose task ends starts the next at once if the budget
         // allows, so no task in flight means the budget is spent.
-        while finished < started {
+        while tally.finished < tally.started {
             if cancel.load(Ordering::Relaxed) {
                 self.abandon();
                 break;
@@ -388,16 +426,20 @@ impl Sampler {
                     rec.traj.newness.push(0.0);
                 }
             }
+            // Every task that ended counts before any slot decides to start.
             for (slot, &task_ended) in ended.iter().enumerate() {
                 if task_ended {
                     if let Some(rec) = self.recordings[slot].take() {
-                        finished += 1;
+                        tally.finished += 1;
+                        tally.finished_frames += rec.traj.len();
                         on_task(rec.traj);
                     }
-                    if budget.allows_another(started, frames) {
-                        self.start_task(slot, version);
-                        started += 1;
-                    }
+                }
+            }
+            for (slot, &task_ended) in ended.iter().enumerate() {
+                if task_ended && self.may_start(budget, tally) {
+                    self.start_task(slot, version);
+                    tally.started += 1;
                 }
             }
         }
@@ -575,11 +617,11 @@ mod tests {
         assert_eq!(boundaries, 8);
     }
 
-    /// A frame budget stops starting tasks once the round has played that
-    /// many frames and finishes every task it started: the tasks are the
-    /// next seeds of the stream, in order, whatever their lengths; they hold
-    /// at least the budget, and taking away the tasks that were in flight
-    /// when it was reached (at most one per slot) leaves less than it.
+    /// A frame budget finishes every task it starts, and those are the next
+    /// seeds of the stream in order, whatever their lengths. With one slot
+    /// its rule shows exactly: a task starts while the finished tasks'
+    /// frames plus their mean length fit the budget. A budget of k·H+ never
+    /// takes fewer than k tasks.
     #[test]
     fn a_frame_budget_finishes_every_task_it_starts() {
         let spec = lookup("MiniGrid-Empty-5x5-v0").expect("env");
@@ -587,7 +629,8 @@ mod tests {
         let agent = Agent::new(&cfg, Device::Cpu, 3);
         let episodes = 2;
         let horizon = episodes * spec.max_steps as usize;
-        for (num_envs, budget) in [(1, 3 * horizon / 2), (3, 2 * horizon + 1)] {
+        let budget = 3 * horizon;
+        for num_envs in [1, 4] {
             let mut sampler = Sampler::new(
                 &agent.model,
                 spec,
@@ -604,20 +647,27 @@ mod tests {
                 .expect("round");
             let lens: Vec<usize> = tasks.iter().map(TaskTrajectory::len).collect();
             assert_eq!(frames, lens.iter().sum::<usize>(), "{num_envs} slots");
-            assert!(
-                frames >= budget,
-                "{frames} < {budget} with {num_envs} slots"
-            );
-            // No task is longer than H+, so the budget takes this many.
-            assert!(tasks.len() >= budget.div_ceil(horizon), "{lens:?}");
-            let before: usize = lens[..lens.len().saturating_sub(num_envs)].iter().sum();
-            assert!(before < budget, "{lens:?}: a task started past the budget");
+            assert!(tasks.len() >= 3, "{lens:?}");
+            assert!(frames <= budget + num_envs * horizon, "{lens:?}");
             let mut seeds: Vec<u64> = tasks.iter().map(|t| t.seed).collect();
             seeds.sort_unstable();
             let want: Vec<u64> = (7..7 + tasks.len() as u64).collect();
             assert_eq!(seeds, want, "{num_envs} slots");
             assert_eq!(sampler.seeds().next, 7 + tasks.len() as u64);
             assert!(tasks.iter().all(|t| t.episodes == episodes as u32));
+            if num_envs == 1 {
+                let fits = |done: &[usize]| {
+                    let sum: usize = done.iter().sum();
+                    sum + sum.div_ceil(done.len()) <= budget
+                };
+                for i in 1..lens.len() {
+                    assert!(
+                        fits(&lens[..i]),
+                        "task {i} started past the budget: {lens:?}"
+                    );
+                }
+                assert!(!fits(&lens), "the round stopped early: {lens:?}");
+            }
         }
     }
 
@@ -642,8 +692,8 @@ mod tests {
             assert_eq!(count, n);
         }
         assert_eq!(sampler.seeds().next, 6);
-        assert!(RoundBudget::Frames(10).allows_another(100, 9));
-        assert!(!RoundBudget::Frames(10).allows_another(0, 10));
-        assert!(!RoundBudget::Tasks(0).allows_another(0, 0));
+        assert!(!RoundBudget::Frames(10).met_by(100, 9));
+        assert!(RoundBudget::Frames(10).met_by(1, 10));
+        assert!(RoundBudget::Tasks(2).met_by(2, 0) && !RoundBudget::Tasks(2).met_by(1, 99));
     }
 }

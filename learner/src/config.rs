@@ -54,11 +54,12 @@ pub enum UpdateBudget {
     /// budget takes more (op-bound: about as costly) updates.
     #[default]
     Tasks,
-    /// Complete tasks until they hold `tasks_per_update` × H+ frames (every
-    /// task started is finished; a round may overshoot by what its last
-    /// tasks had left). The authors' rollouts are a fixed number of frames
-    /// (16 processes × H+); when every task runs to its horizon this is
-    /// exactly `tasks_per_update` tasks.
+    /// Complete tasks of about `tasks_per_update` × H+ frames in all (the
+    /// in-process round's start rule: `common::sampler::RoundBudget`;
+    /// distributed: tasks as they arrive until they hold that many), never
+    /// fewer than `tasks_per_update`. The authors' rollouts are a fixed
+    /// number of frames (16 processes × H+); when every task runs to its
+    /// horizon this is exactly `tasks_per_update` tasks.
     Frames,
 }
 
@@ -442,7 +443,7 @@ impl TrainConfig {
             UpdateBudget::Tasks => format!("{n} tasks"),
             UpdateBudget::Frames => {
                 let h = self.horizon();
-                format!("tasks until {} frames ({n} x H+ {h})", n * h)
+                format!("tasks of about {} frames ({n} x H+ {h})", n * h)
             }
         }
     }
@@ -608,7 +609,7 @@ mod tests {
         assert_eq!(frames.round_budget(), RoundBudget::Frames(64 * 1080));
         assert_eq!(
             frames.update_size(),
-            "tasks until 69120 frames (64 x H+ 1080)"
+            "tasks of about 69120 frames (64 x H+ 1080)"
         );
         let err = TrainConfig::resolve("bimrl", Some("[sampler]\nupdate_budget = \"steps\"\n"))
             .expect_err("unknown budget");

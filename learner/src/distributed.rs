@@ -421,7 +421,7 @@ impl Trainer {
     /// when a stop came first.
     fn collect(&mut self, budget: RoundBudget, tasks: &mut Vec<Submitted>) -> Result<bool> {
         let mut frames = 0;
-        while budget.allows_another(tasks.len(), frames) {
+        while !budget.met_by(tasks.len(), frames) {
             if self.stopping() {
                 return Ok(false);
             }
