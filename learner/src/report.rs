@@ -331,7 +331,9 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                     )
                 }
             };
-            let wall: f64 = runs.iter().map(|r| r.wall_s).sum::<f64>() / runs.len().max(1) as f64;
+            // Per run that has started: pending runs have no wall-clock yet.
+            let started = runs.iter().filter(|r| r.wall_s > 0.0).count();
+            let wall: f64 = runs.iter().map(|r| r.wall_s).sum::<f64>() / started.max(1) as f64;
             let frames: f64 = runs.iter().map(|r| r.frames as f64).sum();
             let secs: f64 = runs.iter().map(|r| r.wall_s).sum();
             let budget: u64 = runs.iter().map(|r| r.run.frames).sum();
