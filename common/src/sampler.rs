@@ -214,7 +214,7 @@ impl Sampler {
                     .recordings
                     .iter()
                     .flatten()
-                    .map(|rec| rec.traj.actions.len().max(mean))
+                    .map(|rec| rec.traj.len().max(mean))
                     .sum();
                 tally.finished_frames + in_flight + mean <= f
             }

@@ -438,13 +438,14 @@ impl TrainConfig {
 
     /// An update's size in words, for progress output.
     pub fn update_size(&self) -> String {
-        let n = self.sampler.tasks_per_update;
-        match self.sampler.update_budget {
-            UpdateBudget::Tasks => format!("{n} tasks"),
-            UpdateBudget::Frames => {
-                let h = self.horizon();
-                format!("tasks of about {} frames ({n} x H+ {h})", n * h)
-            }
+        use common::sampler::RoundBudget;
+        match self.round_budget() {
+            RoundBudget::Tasks(n) => format!("{n} tasks"),
+            RoundBudget::Frames(f) => format!(
+                "tasks of about {f} frames ({} x H+ {})",
+                self.sampler.tasks_per_update,
+                self.horizon()
+            ),
         }
     }
 
