@@ -7,18 +7,26 @@
 //!     cargo bench -p learner --bench update_profile -- [--variant bimrl]
 //!         [--env MiniGrid-MultiRoom-N4-S5-v1] [--updates 4] [--warmup 1]
 //!         [--tasks-per-update N] [--minibatches N] [--config FILE] [--top-ops 25]
+//!         [--checkpoint RUN_DIR/ckpt-N] [--no-pack]
 //!
 //! Times come from updates run with the op counter off; op counts from one
 //! more update with it on (observing every op slows it; the last line says
 //! by how much), which also times each operator and autograd node by name
 //! and prints the `--top-ops` that took most. Defaults: the checked-in config
-//! of the variant.
+//! of the variant. With `--checkpoint` the learner is that checkpoint's (its
+//! weights, optimiser state and its own `config.toml`, which then replaces
+//! every config option): an untrained agent times out on every task, a
+//! trained one plays the short, uneven tasks of late training, whose
+//! updates cost differently. Rounds follow the config's `update_budget`.
+//! `--no-pack` gives every task its own lane (the layout before packing:
+//! the same update in more cells), to measure what packing saves.
 
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use common::rollout::TaskTrajectory;
 use common::sampler::{Sampler, SeedStream};
+use learner::batch::Layout;
 use learner::config::TrainConfig;
 use learner::profile::Sections;
 use learner::update::Learner;
@@ -32,6 +40,8 @@ struct Args {
     warmup: usize,
     overrides: String,
     top_ops: usize,
+    checkpoint: Option<std::path::PathBuf>,
+    pack: bool,
 }
 
 fn parse_args() -> Result<Args> {
@@ -42,6 +52,8 @@ fn parse_args() -> Result<Args> {
         warmup: 1,
         overrides: String::new(),
         top_ops: 25,
+        checkpoint: None,
+        pack: true,
     };
     let mut sampler = String::new();
     let mut ppo = String::new();
@@ -65,6 +77,8 @@ fn parse_args() -> Result<Args> {
                 let n: usize = value("--minibatches")?.parse().context("--minibatches")?;
                 ppo += &format!("minibatches = {n}\n");
             }
+            "--checkpoint" => args.checkpoint = Some(value("--checkpoint")?.into()),
+            "--no-pack" => args.pack = false,
             "--config" => {
                 let path = value("--config")?;
                 args.overrides +=
@@ -85,6 +99,9 @@ fn parse_args() -> Result<Args> {
     if args.updates == 0 {
         bail!("--updates must be at least 1");
     }
+    if args.checkpoint.is_some() && !args.overrides.is_empty() {
+        bail!("--checkpoint runs the checkpoint's own config: drop --config, --tasks-per-update and --minibatches");
+    }
     Ok(args)
 }
 
@@ -96,15 +113,18 @@ fn peak_rss_mib() -> Option<f64> {
     Some(kib / 1024.0)
 }
 
-/// One round of `tasks_per_update` tasks, and how long acting took.
+/// One round of tasks under the config's update budget, and how long acting
+/// took.
 fn collect(learner: &Learner, sampler: &mut Sampler) -> Result<(Vec<TaskTrajectory>, Duration)> {
-    let n = learner.cfg.sampler.tasks_per_update;
-    let mut tasks = Vec::with_capacity(n);
+    let mut tasks = Vec::new();
     let t0 = Instant::now();
     sampler
-        .run_round(&learner.agent.model, learner.version(), n, |t| {
-            tasks.push(t)
-        })
+        .run_round(
+            &learner.agent.model,
+            learner.version(),
+            learner.cfg.round_budget(),
+            |t| tasks.push(t),
+        )
         .context("acting")?;
     Ok((tasks, t0.elapsed()))
 }
@@ -116,10 +136,32 @@ fn frames_of(tasks: &[TaskTrajectory]) -> usize {
 fn main() -> Result<()> {
     let args = parse_args()?;
     tch::set_num_threads(1);
-    let user = format!("[run]\nenv_id = {:?}\n{}", args.env, args.overrides);
-    let cfg = TrainConfig::resolve(&args.variant, Some(&user)).context("config")?;
+    let cfg = match &args.checkpoint {
+        Some(dir) => {
+            let path = dir.join("config.toml");
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str::<TrainConfig>(&text)
+                .with_context(|| format!("parsing {}", path.display()))?
+        }
+        None => {
+            let user = format!("[run]\nenv_id = {:?}\n{}", args.env, args.overrides);
+            TrainConfig::resolve(&args.variant, Some(&user)).context("config")?
+        }
+    };
     let spec = lookup(&cfg.run.env_id)?;
     let mut learner = Learner::new(cfg.clone(), Device::Cpu)?;
+    learner.pack_tasks = args.pack;
+    if let Some(dir) = &args.checkpoint {
+        let meta = learner::checkpoint::load(dir, &mut learner)
+            .with_context(|| format!("loading {}", dir.display()))?;
+        println!(
+            "checkpoint {}: update {}, {} frames",
+            dir.display(),
+            meta.updates,
+            meta.frames
+        );
+    }
     let mut sampler = Sampler::new(
         &learner.agent.model,
         spec,
@@ -130,13 +172,14 @@ fn main() -> Result<()> {
     );
     sampler.newness_k = cfg.sampler.newness_k;
     println!(
-        "update profile: {} on {}, {} tasks/update, {} epochs x {} minibatches, 1 thread, {} timed updates",
-        args.variant,
-        args.env,
-        cfg.sampler.tasks_per_update,
+        "update profile: {} on {}, {} per update, {} epochs x {} minibatches, 1 thread, {} timed updates, tasks {}",
+        cfg.run.variant,
+        cfg.run.env_id,
+        cfg.update_size(),
         cfg.ppo.epochs,
         cfg.ppo.minibatches,
-        args.updates
+        args.updates,
+        if args.pack { "packed into lanes" } else { "one per lane" }
     );
     let params = |vs: &tch::nn::VarStore| -> i64 {
         vs.trainable_variables()
@@ -158,13 +201,17 @@ fn main() -> Result<()> {
         p.clear();
     }
     let (mut act, mut upd) = (Duration::ZERO, Duration::ZERO);
-    let (mut frames, mut padded) = (0usize, 0usize);
+    let (mut frames, mut padded, mut n_tasks) = (0usize, 0usize, 0usize);
+    let mut packed_cells = 0usize;
     for _ in 0..args.updates {
         let (tasks, dt) = collect(&learner, &mut sampler)?;
         act += dt;
         let t_max = tasks.iter().map(|t| t.len()).max().unwrap_or(0);
         frames += frames_of(&tasks);
         padded += t_max * tasks.len();
+        n_tasks += tasks.len();
+        let lengths: Vec<usize> = tasks.iter().map(|t| t.len()).collect();
+        packed_cells += Layout::packed(&lengths).cells();
         let t0 = Instant::now();
         learner.update(&tasks);
         upd += t0.elapsed();
@@ -232,9 +279,11 @@ fn main() -> Result<()> {
         act_ms * 1e3 / act_ops.max(1) as f64
     );
     println!(
-        "\nframes/update {:.0}; real frames fill {:.0}% of the padded [T, B] batch",
+        "\nframes/update {:.0} in {:.1} tasks; real frames fill {:.0}% of a [T, B] batch with a lane per task, {:.0}% packed",
         frames as f64 / n,
-        100.0 * frames as f64 / padded.max(1) as f64
+        n_tasks as f64 / n,
+        100.0 * frames as f64 / padded.max(1) as f64,
+        100.0 * frames as f64 / packed_cells.max(1) as f64
     );
     println!(
         "frames/s: in-process {:.0} (update alone {:.0}, acting alone {:.0}); ops/frame: update {:.1}, acting {:.1}",

@@ -13,6 +13,8 @@ use minigrid::IMAGE_LEN;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
+use crate::batch::Layout;
+
 /// An MLP `dims[0] → … → dims[last]` with ReLUs between layers.
 #[derive(Debug)]
 struct Mlp {
@@ -93,11 +95,11 @@ impl Rnd {
     }
 }
 
-/// `[T, B]` 1 where the next observation of step t is seen for the first time
-/// in its episode (BeBold's episodic gate, keyed on the full observation).
-pub fn first_visit(tasks: &[&TaskTrajectory], t_len: i64) -> Vec<f32> {
-    let b = tasks.len();
-    let mut gate = vec![0f32; t_len as usize * b];
+/// `[T, B]` cells of `layout`: 1 where the next observation of step t is seen
+/// for the first time in its episode (BeBold's episodic gate, keyed on the
+/// full observation).
+pub fn first_visit(tasks: &[&TaskTrajectory], layout: &Layout) -> Vec<f32> {
+    let mut gate = vec![0f32; layout.cells()];
     for (j, task) in tasks.iter().enumerate() {
         let mut seen: HashSet<&[u8]> = HashSet::new();
         let mut terminal = 0;
@@ -115,7 +117,7 @@ pub fn first_visit(tasks: &[&TaskTrajectory], t_len: i64) -> Vec<f32> {
                 &task.images[(t + 1) * IMAGE_LEN..(t + 2) * IMAGE_LEN]
             };
             if seen.insert(next) {
-                gate[t * b + j] = 1.0;
+                gate[layout.cell(j, t)] = 1.0;
             }
         }
     }

@@ -22,7 +22,7 @@ use common::rollout::TaskTrajectory;
 use minigrid::splitmix::SplitMix64;
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::batch::{per_task_to_tensor, tensor_to_per_task, TaskBatch};
+use crate::batch::{per_task_to_cells, per_task_to_tensor, tensor_to_per_task, Layout, TaskBatch};
 use crate::buffer::TaskBuffer;
 use crate::config::{TrainConfig, ValueTarget};
 use crate::exploration::{bebold_bonus, first_visit, hyperx_weight, Rnd};
@@ -79,6 +79,10 @@ pub struct Learner {
     /// Per-section time and op counts of updates, when profiling (the
     /// profile bench sets it; `None` costs nothing).
     pub profile: Option<Sections>,
+    /// Pack short tasks behind each other in a batch's lanes (the default;
+    /// the same update as one task per lane, in fewer cells). Off only to
+    /// compare the two (the packing test, the profile bench).
+    pub pack_tasks: bool,
     device: Device,
 }
 
@@ -248,10 +252,23 @@ impl Learner {
             poison_next_grad: false,
             return_norm,
             profile: None,
+            pack_tasks: true,
             device,
         };
         learner.apply_schedules();
         Ok(learner)
+    }
+
+    /// `tasks` as a batch: packed into lanes, or one per lane.
+    fn batch(&self, tasks: &[&TaskTrajectory]) -> TaskBatch {
+        let lengths: Vec<usize> = tasks.iter().map(|t| t.len()).collect();
+        let layout = if self.pack_tasks {
+            Layout::packed(&lengths)
+        } else {
+            Layout::padded(&lengths)
+        };
+        let latent = self.agent.config().encoder.latent;
+        TaskBatch::with_layout(tasks, layout, latent, self.device)
     }
 
     /// Charges the time since the previous lap to profile section `name`.
@@ -414,8 +431,8 @@ impl Learner {
             }
             ExplorationBonus::BeBold => {
                 if let Some(rnd) = &self.rnd {
-                    let first =
-                        Tensor::from_slice(&first_visit(tasks, batch.t_len)).to_device(self.device);
+                    let first = Tensor::from_slice(&first_visit(tasks, &batch.layout))
+                        .to_device(self.device);
                     bonus = bebold_bonus(
                         rnd,
                         &batch.obs.reshape([rows, OBS_DIM]),
@@ -445,7 +462,7 @@ impl Learner {
             "reward/bonus_mean",
             masked_mean(&bonus, &valid).double_value(&[]),
         );
-        let bonus = tensor_to_per_task(&bonus.reshape([batch.t_len, batch.b]), &batch.lengths);
+        let bonus = tensor_to_per_task(&bonus.reshape([batch.t_len, batch.b]), &batch.layout);
         let extrinsic: Vec<Vec<f32>> = tasks
             .iter()
             .map(|t| {
@@ -510,18 +527,17 @@ impl Learner {
 
     /// One update on `tasks` (complete, validated). Returns its statistics.
     pub fn update(&mut self, tasks: &[TaskTrajectory]) -> UpdateStats {
-        let latent = self.agent.config().encoder.latent;
         let refs: Vec<&TaskTrajectory> = tasks.iter().collect();
         if let Some(p) = &mut self.profile {
             p.restart();
         }
-        let batch = TaskBatch::new(&refs, latent, self.device);
+        let batch = self.batch(&refs);
         let mut stats = UpdateStats::new();
         self.lap("batch");
         // Current-weights pass: critic values, latents for the bonuses.
         let out0 = tch::no_grad(|| self.forward(&batch.inputs, batch.b));
         self.lap("current-weights pass");
-        let values0 = tensor_to_per_task(&out0.values, &batch.lengths);
+        let values0 = tensor_to_per_task(&out0.values, &batch.layout);
         let shaped = self.shaped_rewards(&refs, &batch, &out0, &mut stats);
         let (gamma, lambda) = (self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda);
         let mut advantages = Vec::with_capacity(tasks.len());
@@ -599,6 +615,7 @@ impl Learner {
         stats.insert("optim/lr_model", self.opt.lr(GROUP_MODEL));
         stats.insert("guard/skipped_total", self.skipped_total() as f64);
         stats.insert("batch/tasks", tasks.len() as f64);
+        stats.insert("batch/fill", batch.layout.fill());
         // Running statistics move only here, between updates (the model's
         // invariant: acting and recomputing never change them).
         self.update_normalizers(&batch, &out0);
@@ -625,23 +642,22 @@ impl Learner {
         vp_targets: &[Vec<f32>],
         epoch: usize,
     ) -> BTreeMap<&'static str, f64> {
-        let latent = self.agent.config().encoder.latent;
         let mut refs: Vec<&TaskTrajectory> = chosen.iter().map(|&i| &tasks[i]).collect();
         let n_current = refs.len();
         refs.extend(extra.iter());
-        let batch = TaskBatch::new(&refs, latent, self.device);
-        let (t_len, b) = (batch.t_len, batch.b);
-        // PPO and value losses only on the current batch's tasks.
-        let mut current = vec![0f32; b as usize];
-        current[..n_current].iter_mut().for_each(|c| *c = 1.0);
-        let current = Tensor::from_slice(&current)
-            .to_device(self.device)
-            .unsqueeze(0);
-        let policy_mask = &batch.valid * &current;
+        let batch = self.batch(&refs);
+        let b = batch.b;
+        // PPO and value losses only on the current batch's tasks' steps.
+        let current: Vec<Vec<f32>> = refs
+            .iter()
+            .enumerate()
+            .map(|(j, t)| vec![if j < n_current { 1.0 } else { 0.0 }; t.len()])
+            .collect();
+        let policy_mask = per_task_to_tensor(&current, &batch.layout, self.device);
         let pad = |per_task: &[Vec<f32>]| {
             let mut v: Vec<Vec<f32>> = chosen.iter().map(|&i| per_task[i].clone()).collect();
             v.extend(extra.iter().map(|t| vec![0.0; t.len()]));
-            per_task_to_tensor(&v, t_len, self.device)
+            per_task_to_tensor(&v, &batch.layout, self.device)
         };
         let (advantages, returns) = (pad(advantages), pad(returns));
         let (old_values, vp_targets) = (pad(values0), pad(vp_targets));
@@ -775,7 +791,7 @@ impl Learner {
                     stats.insert("memory/hebb_w_norm", norm);
                 }
             }
-            let episode = episode_ids(batch, self.device);
+            let episode = episode_index(batch, self.device);
             if let Some(att) = &out.hebbian_attention {
                 let later = &batch.valid * episode.ge(1).to_kind(Kind::Float);
                 if later.sum(Kind::Float).double_value(&[]) > 0.0 {
@@ -786,14 +802,24 @@ impl Learner {
                 }
             }
             if let (Some(mu), Some(lv)) = (&out.latent_mean, &out.latent_logvar) {
-                // The final posterior of each task: its last real step.
-                let last: Vec<i64> = batch.lengths.iter().map(|&l| l.max(1) as i64 - 1).collect();
-                let idx = Tensor::from_slice(&last)
-                    .to_device(self.device)
-                    .reshape([1, -1, 1])
-                    .expand([1, batch.b, mu.size()[2]], false);
-                let mu_f = mu.gather(0, &idx, false);
-                let lv_f = lv.gather(0, &idx, false);
+                // The final posterior of each step's task: its last real
+                // step (padding reads its own cell; it is masked).
+                let layout = &batch.layout;
+                let mut last: Vec<i64> = (0..layout.cells() as i64).collect();
+                for (j, &len) in layout.lengths.iter().enumerate() {
+                    let end = layout.cell(j, len.max(1) - 1) as i64;
+                    for t in 0..len {
+                        last[layout.cell(j, t)] = end;
+                    }
+                }
+                let idx = Tensor::from_slice(&last).to_device(self.device);
+                let size = mu.size();
+                let at_end = |x: &Tensor| {
+                    x.reshape([size[0] * size[1], size[2]])
+                        .index_select(0, &idx)
+                        .reshape([size[0], size[1], size[2]])
+                };
+                let (mu_f, lv_f) = (at_end(mu), at_end(lv));
                 let kl = ((&lv_f - lv) + (lv.exp() + (mu - &mu_f).square()) / lv_f.exp() - 1.0)
                     .sum_dim_intlist(2, false, Kind::Float)
                     * 0.5;
@@ -929,14 +955,37 @@ fn hyper_state(out: &SequenceOutput, next_obs: &Tensor) -> Option<Tensor> {
     ))
 }
 
-/// `[T, B]` int64 episode index of every step.
-fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
+/// `[T, B]` int64 episode index of every step within its task (0 on
+/// padding).
+fn episode_index(batch: &TaskBatch, device: Device) -> Tensor {
     let ids: Vec<Vec<f32>> = batch
         .host_episode
         .iter()
         .map(|v| v.iter().map(|&e| e as f32).collect())
         .collect();
-    per_task_to_tensor(&ids, batch.t_len, device).to_kind(Kind::Int64)
+    per_task_to_tensor(&ids, &batch.layout, device).to_kind(Kind::Int64)
+}
+
+/// `[T, B]` int64 ids of every step's episode, distinct for every (task,
+/// episode) of the batch, so tasks packed in one lane never share one.
+fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
+    let mut base = 0i64;
+    let ids: Vec<f32> = {
+        let per_task: Vec<Vec<f32>> = batch
+            .host_episode
+            .iter()
+            .map(|v| {
+                let ids = v.iter().map(|&e| (base + i64::from(e)) as f32).collect();
+                base += v.last().map_or(0, |&e| i64::from(e) + 1);
+                ids
+            })
+            .collect();
+        per_task_to_cells(&per_task, &batch.layout)
+    };
+    Tensor::from_slice(&ids)
+        .reshape([batch.t_len, batch.b])
+        .to_device(device)
+        .to_kind(Kind::Int64)
 }
 
 #[cfg(test)]
@@ -1021,12 +1070,13 @@ mod tests {
         let mut opt = Adam::new(params, 0.9, 0.999, 1e-8);
         opt.set_lr(0, 3e-3);
         let times = Tensor::from_slice(&[1i64, 5, 9, 13, 2, 6, 10, 14]).reshape([2, 4]);
+        let queries = times.ones_like().to_kind(Kind::Float);
         let episode = episode_ids(&batch, Device::Cpu);
         let mut losses = Vec::new();
         for _ in 0..60 {
             let out = learner.forward(&batch.inputs, batch.b);
             let events = out.memory_events.as_ref().expect("events");
-            let loss = retrieval_loss(mem, events, &episode, &batch.valid, &times);
+            let loss = retrieval_loss(mem, events, &episode, &batch.valid, &times, &queries);
             losses.push(loss.double_value(&[]));
             opt.zero_grad();
             loss.backward();
@@ -1059,6 +1109,138 @@ mod tests {
             })
             .expect("round");
         tasks
+    }
+
+    /// Tasks of 4, 3, 2 and 1 episodes on MultiRoom-N4-S5, where the
+    /// untrained agent times out every episode (80 steps): lengths 320, 240,
+    /// 160 and 80, so packing them is the same on every run (320 | 240 + 80
+    /// | 160 + 160 ...).
+    fn uneven_timeouts(learner: &Learner) -> Vec<TaskTrajectory> {
+        let mut tasks = Vec::new();
+        for episodes in [4, 3, 2, 1, 2, 1] {
+            tasks.extend(collect_episodes(learner, 1, episodes));
+        }
+        tasks
+    }
+
+    fn n4s5(variant: &str) -> TrainConfig {
+        let text = "[run]\nenv_id = \"MiniGrid-MultiRoom-N4-S5-v1\"\nseed = 5\n\
+                    [sampler]\nnum_envs = 6\ntasks_per_update = 6\n\
+                    [ppo]\nminibatches = 2\nepochs = 2\n\
+                    [elbo]\nelbo_times = 4\ndecode_times = 4\nbuffer_tasks_per_minibatch = 0\n\
+                    [value_prediction]\ntimes = 4\ndecode_times = 4\n[eval]\ntasks = 2\n";
+        TrainConfig::resolve(variant, Some(text)).expect("config")
+    }
+
+    /// A task packed behind another in its lane recomputes exactly what its
+    /// actor computed (every recurrent state and both memories reset at its
+    /// start), as one task per lane does.
+    #[test]
+    fn packed_tasks_recompute_their_acted_log_probs_and_values() {
+        let check = |learner: &Learner, tasks: &[TaskTrajectory], what: &str| {
+            let refs: Vec<&TaskTrajectory> = tasks.iter().collect();
+            let batch = learner.batch(&refs);
+            let out = learner.forward(&batch.inputs, batch.b);
+            let logp = action_log_probs(&out.logits, &batch.actions);
+            let ratio: Tensor =
+                (logp - &batch.behaviour_log_probs).exp() * &batch.valid + (1.0 - &batch.valid);
+            let worst = (ratio - 1.0).abs().max().double_value(&[]);
+            assert!(worst < 1e-5, "{what}: ratio off by {worst}");
+            let values = (&out.values - &batch.behaviour_values).abs() * &batch.valid;
+            let worst = values.max().double_value(&[]);
+            assert!(worst < 1e-5, "{what}: values off by {worst}");
+            batch.layout
+        };
+        for variant in ["bimrl", "varibad", "rl2"] {
+            let learner = Learner::new(n4s5(variant), Device::Cpu).expect("learner");
+            let layout = check(&learner, &uneven_timeouts(&learner), variant);
+            assert!(
+                layout.lanes < layout.tasks() && layout.fill() > 0.7,
+                "{variant}: {layout:?}"
+            );
+            // Short, uneven episodes too (random play ends some early).
+            let learner =
+                Learner::new(tiny(variant, "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
+            check(&learner, &collect_episodes(&learner, 6, 4), variant);
+        }
+    }
+
+    /// One update on tasks packed into lanes changes every weight as the
+    /// same update with one task per lane does, and reports the same losses:
+    /// packing only moves cells (float sums in another order).
+    #[test]
+    fn a_packed_update_equals_the_update_with_a_lane_per_task() {
+        for variant in ["bimrl", "varibad-bebold"] {
+            let mut packed = Learner::new(n4s5(variant), Device::Cpu).expect("learner");
+            let mut padded = Learner::new(n4s5(variant), Device::Cpu).expect("learner");
+            padded.pack_tasks = false;
+            tch::no_grad(|| {
+                padded.agent.vs.copy(&packed.agent.vs).expect("same agent");
+                padded
+                    .decoders_vs
+                    .copy(&packed.decoders_vs)
+                    .expect("same heads");
+                if let (Some(a), Some(b)) = (&mut padded.rnd, &packed.rnd) {
+                    a.predictor_vs.copy(&b.predictor_vs).expect("same rnd");
+                    a.target_vs.copy(&b.target_vs).expect("same rnd");
+                }
+            });
+            let tasks = uneven_timeouts(&packed);
+            let before: BTreeMap<String, Tensor> = packed
+                .agent
+                .vs
+                .variables()
+                .into_iter()
+                .map(|(n, t)| (n, t.detach().copy()))
+                .collect();
+            let (a, b) = (packed.update(&tasks), padded.update(&tasks));
+            assert!(a["batch/fill"] > 0.7 && b["batch/fill"] < 0.65, "{a:?}");
+            for key in [
+                "losses/total",
+                "losses/policy",
+                "losses/value",
+                "losses/entropy",
+                "losses/elbo_state",
+                "losses/elbo_kl",
+                "losses/elbo_action",
+                "losses/value_prediction",
+                "losses/memory_retrieval",
+                "reward/bonus_mean",
+                "belief/kl_ep4",
+                "clipfrac_lag/0",
+            ] {
+                let (x, y) = (a.get(key), b.get(key));
+                assert_eq!(x.is_some(), y.is_some(), "{variant}: {key}");
+                if let (Some(x), Some(y)) = (x, y) {
+                    assert!(
+                        (x - y).abs() <= 1e-4 * y.abs().max(1e-3),
+                        "{variant}: {key} packed {x} vs {y}"
+                    );
+                }
+            }
+            let after_b: BTreeMap<String, Tensor> =
+                padded.agent.vs.variables().into_iter().collect();
+            let changes: Vec<(String, f64, f64)> = packed
+                .agent
+                .vs
+                .variables()
+                .into_iter()
+                .map(|(name, t)| {
+                    let d_a = &t - &before[&name];
+                    let d_b = &after_b[&name] - &before[&name];
+                    let diff = (&d_a - &d_b).norm().double_value(&[]);
+                    (name, diff, d_b.norm().double_value(&[]))
+                })
+                .collect();
+            let largest = changes.iter().map(|c| c.2).fold(0.0, f64::max);
+            assert!(largest > 0.0, "{variant}: nothing moved");
+            for (name, diff, norm) in &changes {
+                assert!(
+                    *diff <= 1e-4 * norm + 1e-4 * largest,
+                    "{variant}: {name} changed by {diff} more (of {norm})"
+                );
+            }
+        }
     }
 
     #[test]

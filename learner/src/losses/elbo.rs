@@ -9,6 +9,7 @@ use minigrid::splitmix::SplitMix64;
 use tch::{Device, Kind, Reduction, Tensor};
 
 use super::masked_mean;
+use crate::batch::Layout;
 
 /// KL(N(μ₁, σ₁²) ‖ N(μ₂, σ₂²)) summed over the last dimension.
 pub fn gaussian_kl(mu1: &Tensor, logvar1: &Tensor, mu2: &Tensor, logvar2: &Tensor) -> Tensor {
@@ -17,16 +18,20 @@ pub fn gaussian_kl(mu1: &Tensor, logvar1: &Tensor, mu2: &Tensor, logvar2: &Tenso
 }
 
 /// Per-step KL of the posterior sequence `[T, B, d]` to the previous
-/// posterior (N(0, I) before the first step) or, with `to_prior`, to N(0, I).
-pub fn sequence_kl(mu: &Tensor, logvar: &Tensor, to_prior: bool) -> Tensor {
+/// posterior (N(0, I) at a task's first step: the first of the sequence and
+/// wherever `task_start [T, B]` is 1) or, with `to_prior`, to N(0, I).
+pub fn sequence_kl(mu: &Tensor, logvar: &Tensor, task_start: &Tensor, to_prior: bool) -> Tensor {
     let zeros = mu.get(0).zeros_like().unsqueeze(0);
     if to_prior {
         let z = mu.zeros_like();
         return gaussian_kl(mu, logvar, &z, &z);
     }
     let t = mu.size()[0];
-    let prev_mu = Tensor::cat(&[zeros.shallow_clone(), mu.narrow(0, 0, t - 1)], 0);
-    let prev_logvar = Tensor::cat(&[zeros, logvar.narrow(0, 0, t - 1)], 0);
+    // A task packed behind another in its lane starts from the prior, not
+    // from the other task's last posterior.
+    let carry = task_start.ones_like().g_sub(task_start).unsqueeze(2);
+    let prev_mu = Tensor::cat(&[zeros.shallow_clone(), mu.narrow(0, 0, t - 1)], 0) * &carry;
+    let prev_logvar = Tensor::cat(&[zeros, logvar.narrow(0, 0, t - 1)], 0) * carry;
     gaussian_kl(mu, logvar, &prev_mu, &prev_logvar)
 }
 
@@ -55,13 +60,13 @@ pub struct PairSpec {
     pub offset: usize,
 }
 
-/// Decode pairs over a `[T, B]` batch of tasks with `lengths`, for the
-/// batch columns `tasks`; `None` when every chosen task is empty.
+/// Decode pairs over a `[T, B]` batch laid out as `layout`, for its tasks
+/// `tasks` (drawn task by task in that order, so the draws do not depend on
+/// the layout); `None` when every chosen task is empty.
 pub fn sample_pairs(
     rng: &mut SplitMix64,
-    lengths: &[usize],
+    layout: &Layout,
     tasks: &[usize],
-    b: usize,
     spec: &PairSpec,
     device: Device,
 ) -> Option<DecodePairs> {
@@ -69,7 +74,7 @@ pub fn sample_pairs(
     let mut rows = Vec::new();
     let mut valid = Vec::new();
     for &j in tasks {
-        let len = lengths[j];
+        let len = layout.lengths[j];
         if len == 0 {
             continue;
         }
@@ -77,10 +82,10 @@ pub fn sample_pairs(
             let t = (rng.next_u64() % len as u64) as usize;
             for _ in 0..spec.decode {
                 let d = (rng.next_u64() % len as u64) as usize;
-                latent_rows.push((t * b + j) as i64);
+                latent_rows.push(layout.cell(j, t) as i64);
                 for i in 0..spec.horizons {
                     let u = d + spec.offset + i;
-                    rows.push((u.min(len - 1) * b + j) as i64);
+                    rows.push(layout.cell(j, u.min(len - 1)) as i64);
                     valid.push(if u < len { 1f32 } else { 0.0 });
                 }
             }
@@ -179,9 +184,16 @@ pub fn reconstruction(
     terms
 }
 
-/// KL term averaged over real steps (`valid [T, B]`).
-pub fn kl_term(mu: &Tensor, logvar: &Tensor, valid: &Tensor, to_prior: bool) -> Tensor {
-    masked_mean(&sequence_kl(mu, logvar, to_prior), valid)
+/// KL term averaged over real steps (`valid [T, B]`), each task's first
+/// step (`task_start [T, B]`) against N(0, I).
+pub fn kl_term(
+    mu: &Tensor,
+    logvar: &Tensor,
+    valid: &Tensor,
+    task_start: &Tensor,
+    to_prior: bool,
+) -> Tensor {
+    masked_mean(&sequence_kl(mu, logvar, task_start, to_prior), valid)
 }
 
 #[cfg(test)]
@@ -223,10 +235,19 @@ mod tests {
         // [T = 2, B = 1, d = 1]: μ = [1, 1], logvar 0: KL_0 = 0.5 (vs N(0,1)), KL_1 = 0.
         let mu = Tensor::from_slice(&[1.0f32, 1.0]).reshape([2, 1, 1]);
         let lv = mu.zeros_like();
-        let kl = Vec::<f32>::try_from(sequence_kl(&mu, &lv, false).reshape([-1])).expect("kl");
-        assert!((kl[0] - 0.5).abs() < 1e-6 && kl[1].abs() < 1e-6, "{kl:?}");
-        let kl = Vec::<f32>::try_from(sequence_kl(&mu, &lv, true).reshape([-1])).expect("kl");
-        assert!((kl[1] - 0.5).abs() < 1e-6);
+        let starts = Tensor::from_slice(&[1.0f32, 0.0]).reshape([2, 1]);
+        let kl = |to_prior: bool, starts: &Tensor| {
+            Vec::<f32>::try_from(sequence_kl(&mu, &lv, starts, to_prior).reshape([-1])).expect("kl")
+        };
+        let one_task = kl(false, &starts);
+        assert!(
+            (one_task[0] - 0.5).abs() < 1e-6 && one_task[1].abs() < 1e-6,
+            "{one_task:?}"
+        );
+        assert!((kl(true, &starts)[1] - 0.5).abs() < 1e-6);
+        // A second task starting at step 1 of the lane is against the prior.
+        let two_tasks = kl(false, &Tensor::from_slice(&[1.0f32, 1.0]).reshape([2, 1]));
+        assert!((two_tasks[1] - 0.5).abs() < 1e-6, "{two_tasks:?}");
     }
 
     #[test]
@@ -239,7 +260,8 @@ mod tests {
             horizons: 3,
             offset: 1,
         };
-        let pairs = sample_pairs(&mut rng, &[3, 5], &[0, 1], 2, &spec, Device::Cpu).expect("pairs");
+        let layout = Layout::padded(&[3, 5]);
+        let pairs = sample_pairs(&mut rng, &layout, &[0, 1], &spec, Device::Cpu).expect("pairs");
         let rows = Vec::<i64>::try_from(pairs.rows.reshape([-1])).expect("rows");
         let valid = Vec::<f32>::try_from(pairs.valid.reshape([-1])).expect("valid");
         let latent = Vec::<i64>::try_from(&pairs.latent_rows).expect("latent");
@@ -258,5 +280,52 @@ mod tests {
             }
         }
         assert!(valid.contains(&0.0) && valid.contains(&1.0));
+    }
+
+    /// Packed behind one another, tasks get the same draws (as (task, step))
+    /// as one per lane, and no pair reaches into a neighbour.
+    #[test]
+    fn decode_pairs_are_the_same_draws_in_a_packed_lane() {
+        let lengths = [3, 5, 2];
+        let spec = PairSpec {
+            times: 3,
+            decode: 3,
+            horizons: 3,
+            offset: 1,
+        };
+        let steps = |layout: &Layout| {
+            let mut owner = vec![None; layout.cells()];
+            for (j, &len) in layout.lengths.iter().enumerate() {
+                for t in 0..len {
+                    owner[layout.cell(j, t)] = Some((j, t));
+                }
+            }
+            let pairs = sample_pairs(
+                &mut SplitMix64::for_seed(7),
+                layout,
+                &[0, 1, 2],
+                &spec,
+                Device::Cpu,
+            )
+            .expect("pairs");
+            let cells = |x: &Tensor| {
+                Vec::<i64>::try_from(x.reshape([-1]))
+                    .expect("rows")
+                    .into_iter()
+                    .map(|c| owner[c as usize].expect("a real step"))
+                    .collect::<Vec<_>>()
+            };
+            (cells(&pairs.latent_rows), cells(&pairs.rows))
+        };
+        let packed = Layout::packed(&lengths);
+        assert_eq!(packed.lanes, 2, "the 3- and 2-step tasks share a lane");
+        let (latent, rows) = steps(&packed);
+        assert_eq!(
+            (latent.clone(), rows.clone()),
+            steps(&Layout::padded(&lengths))
+        );
+        for (p, chunk) in rows.chunks(3).enumerate() {
+            assert!(chunk.iter().all(|&(task, _)| task == latent[p].0));
+        }
     }
 }

@@ -18,16 +18,18 @@ pub fn hebbian_l2(a: &Tensor, b: &Tensor, coef: f64) -> Tensor {
 }
 
 /// Squared error between the memory's readout for `query_times [B, Q]`
-/// (int64 step indices) and the values those events stored, each query
-/// seeing the events of its own episode (`episode [T, B]` int64 ids, `valid
-/// [T, B]`), as at the episode's end; divided by the mean squared stored
-/// value, so the loss is scale-free (1 for a zero readout).
+/// (int64 step indices of each lane; those where `query_mask [B, Q]` is 0
+/// are not queries) and the values those events stored, each query seeing
+/// the events of its own episode (`episode [T, B]` int64 ids, unique in a
+/// lane; `valid [T, B]`), as at the episode's end; divided by the mean
+/// squared stored value, so the loss is scale-free (1 for a zero readout).
 pub fn retrieval_loss(
     memory: &Memory,
     events: &MemoryEvents,
     episode: &Tensor,
     valid: &Tensor,
     query_times: &Tensor,
+    query_mask: &Tensor,
 ) -> Tensor {
     // [B, T, …] layouts.
     let keys = events.keys.transpose(0, 1);
@@ -53,7 +55,7 @@ pub fn retrieval_loss(
         .eq_tensor(&ep.unsqueeze(1))
         .to_kind(Kind::Float)
         * ok.unsqueeze(1); // [B, Q, T]
-    let q_ok = ok.gather(1, query_times, false); // [B, Q]
+    let q_ok = ok.gather(1, query_times, false) * query_mask; // [B, Q]
     let pred = memory.retrieve(&picked_queries, &keys, &values, &visible);
     let err = (pred - &target).square().mean_dim(2, false, Kind::Float) * &q_ok;
     // Relative to the stored values' own scale (detached): the values are

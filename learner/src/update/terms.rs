@@ -17,7 +17,7 @@ use tch::{Kind, Tensor};
 use super::{
     decoder_latent, episode_ids, hyper_state, Learner, CLIPFRAC_BY_LAG, LAG_CLIPPED, LAG_STEPS,
 };
-use crate::batch::TaskBatch;
+use crate::batch::{tensor_to_per_task, TaskBatch};
 use crate::losses::elbo::{kl_term, reconstruction, sample_pairs, ElboData, PairSpec};
 use crate::losses::masked_mean;
 use crate::losses::ppo::{normalize, policy_loss, value_loss};
@@ -136,18 +136,14 @@ impl Learner {
         let clipped = tch::no_grad(|| {
             let ratio = (&logp - &mb.batch.behaviour_log_probs).exp();
             let c = (ratio - 1.0).abs().gt(p.clip).to_kind(Kind::Float) * &mb.policy_mask;
-            (
-                Vec::<f32>::try_from(c.sum_dim_intlist(0, false, Kind::Float)).unwrap_or_default(),
-                Vec::<f32>::try_from(mb.policy_mask.sum_dim_intlist(0, false, Kind::Float))
-                    .unwrap_or_default(),
-            )
+            let per_task = |x: &Tensor| tensor_to_per_task(x, &mb.batch.layout);
+            (per_task(&c), per_task(&mb.policy_mask))
         });
         for (j, &i) in mb.chosen.iter().enumerate() {
             let bucket = lag_of(i);
-            if let (Some(c), Some(n)) = (clipped.0.get(j), clipped.1.get(j)) {
-                *stats.entry(LAG_CLIPPED[bucket]).or_insert(0.0) += f64::from(*c);
-                *stats.entry(LAG_STEPS[bucket]).or_insert(0.0) += f64::from(*n);
-            }
+            let sum = |v: &[Vec<f32>]| v[j].iter().map(|&x| f64::from(x)).sum::<f64>();
+            *stats.entry(LAG_CLIPPED[bucket]).or_insert(0.0) += sum(&clipped.0);
+            *stats.entry(LAG_STEPS[bucket]).or_insert(0.0) += sum(&clipped.1);
         }
         stats.insert("losses/policy", pl.pg_loss.double_value(&[]));
         stats.insert("losses/value", vl.double_value(&[]));
@@ -176,21 +172,14 @@ impl Learner {
             mb.out.latent_mean.as_ref()?,
             mb.out.latent_logvar.as_ref()?,
         );
-        let all: Vec<usize> = (0..mb.batch.b as usize).collect();
+        let all: Vec<usize> = (0..mb.batch.layout.tasks()).collect();
         let spec = PairSpec {
             times: e.elbo_times,
             decode: e.decode_times,
             horizons: 1 + dec.n_step() as usize,
             offset: 0,
         };
-        let pairs = sample_pairs(
-            &mut self.rng,
-            &mb.batch.lengths,
-            &all,
-            mb.batch.b as usize,
-            &spec,
-            self.device,
-        )?;
+        let pairs = sample_pairs(&mut self.rng, &mb.batch.layout, &all, &spec, self.device)?;
         let rows = mb.rows();
         let data = ElboData {
             latent: &m,
@@ -200,7 +189,13 @@ impl Learner {
             rewards: &mb.batch.rewards.reshape([rows]),
         };
         let rec = reconstruction(dec, &data, &pairs, e.horizon_discount);
-        let kl = kl_term(mu, lv, &mb.batch.valid, e.kl_to_prior);
+        let kl = kl_term(
+            mu,
+            lv,
+            &mb.batch.valid,
+            &mb.batch.inputs.task_start,
+            e.kl_to_prior,
+        );
         let elbo = &rec.state * e.state_coef
             + &rec.reward * e.reward_coef
             + &rec.action * e.action_coef
@@ -227,7 +222,6 @@ impl Learner {
             return None;
         }
         let current: Vec<usize> = (0..mb.chosen.len()).collect();
-        let b = mb.batch.b as usize;
         let mut rng_pairs = SplitMix64::for_seed(self.rng.next_u64());
         let mut rng_targets = rng_pairs.clone();
         let mut spec = PairSpec {
@@ -236,10 +230,10 @@ impl Learner {
             horizons: 1 + dec.value_n_step() as usize,
             offset: 0,
         };
-        let lengths = &mb.batch.lengths;
-        let pairs = sample_pairs(&mut rng_pairs, lengths, &current, b, &spec, self.device);
+        let layout = &mb.batch.layout;
+        let pairs = sample_pairs(&mut rng_pairs, layout, &current, &spec, self.device);
         spec.offset = 1;
-        let targets = sample_pairs(&mut rng_targets, lengths, &current, b, &spec, self.device);
+        let targets = sample_pairs(&mut rng_targets, layout, &current, &spec, self.device);
         let rows = mb.rows();
         let vp = value_prediction_loss(
             dec,
@@ -268,18 +262,33 @@ impl Learner {
         let ml = &self.cfg.memory_loss;
         if let (true, Some(events)) = (ml.retrieval_coef > 0.0, &mb.out.memory_events) {
             let q = ml.retrieval_events.max(1);
-            let lengths = &mb.batch.lengths;
-            let mut times = Vec::with_capacity(lengths.len() * q);
-            for &len in lengths {
+            let layout = &mb.batch.layout;
+            // Drawn task by task (the layout does not change the draws),
+            // then gathered per lane: a lane holds q queries per task.
+            let mut per_lane: Vec<Vec<i64>> = vec![Vec::new(); layout.lanes];
+            for (j, &len) in layout.lengths.iter().enumerate() {
                 for _ in 0..q {
-                    times.push((self.rng.next_u64() % len.max(1) as u64) as i64);
+                    let t = (self.rng.next_u64() % len.max(1) as u64) as usize;
+                    if len > 0 {
+                        per_lane[layout.lane[j]].push((layout.start[j] + t) as i64);
+                    }
                 }
             }
+            let width = per_lane.iter().map(Vec::len).max().unwrap_or(0).max(1);
+            let (mut times, mut mask) = (Vec::new(), Vec::new());
+            for lane in &per_lane {
+                times.extend(lane.iter().copied().chain(std::iter::repeat(0)).take(width));
+                mask.extend((0..width).map(|i| if i < lane.len() { 1f32 } else { 0.0 }));
+            }
+            let shape = [layout.lanes as i64, width as i64];
             let times = Tensor::from_slice(&times)
-                .reshape([mb.batch.b, q as i64])
+                .reshape(shape)
+                .to_device(self.device);
+            let mask = Tensor::from_slice(&mask)
+                .reshape(shape)
                 .to_device(self.device);
             let episode = episode_ids(&mb.batch, self.device);
-            let rl = retrieval_loss(mem, events, &episode, &mb.policy_mask, &times);
+            let rl = retrieval_loss(mem, events, &episode, &mb.policy_mask, &times, &mask);
             stats.insert("losses/memory_retrieval", rl.double_value(&[]));
             terms.retrieval = Some(rl);
         }
