@@ -206,12 +206,11 @@ fn main() -> Result<()> {
     for _ in 0..args.updates {
         let (tasks, dt) = collect(&learner, &mut sampler)?;
         act += dt;
-        let t_max = tasks.iter().map(|t| t.len()).max().unwrap_or(0);
-        frames += frames_of(&tasks);
-        padded += t_max * tasks.len();
-        n_tasks += tasks.len();
         let lengths: Vec<usize> = tasks.iter().map(|t| t.len()).collect();
+        frames += frames_of(&tasks);
+        padded += Layout::padded(&lengths).cells();
         packed_cells += Layout::packed(&lengths).cells();
+        n_tasks += tasks.len();
         let t0 = Instant::now();
         learner.update(&tasks);
         upd += t0.elapsed();

@@ -106,9 +106,7 @@ pub struct TaskBatch {
     pub t_len: i64,
     /// Lanes.
     pub b: i64,
-    /// Per-task lengths.
-    pub lengths: Vec<usize>,
-    /// Where each task sits.
+    /// Where each task sits (and its length).
     pub layout: Layout,
     /// Model inputs.
     pub inputs: SequenceInputs,
@@ -239,7 +237,6 @@ impl TaskBatch {
         TaskBatch {
             t_len: t,
             b: bb,
-            lengths: layout.lengths.clone(),
             layout,
             inputs: SequenceInputs {
                 images,
@@ -265,7 +262,7 @@ impl TaskBatch {
 
     /// Frames (real steps) in the batch.
     pub fn frames(&self) -> usize {
-        self.lengths.iter().sum()
+        self.layout.lengths.iter().sum()
     }
 }
 
@@ -278,7 +275,7 @@ pub fn per_task_to_tensor(values: &[Vec<f32>], layout: &Layout, device: Device) 
 }
 
 /// Per-task host values → the time-major cells of `layout` (0 on padding).
-pub fn per_task_to_cells(values: &[Vec<f32>], layout: &Layout) -> Vec<f32> {
+fn per_task_to_cells(values: &[Vec<f32>], layout: &Layout) -> Vec<f32> {
     let mut flat = vec![0f32; layout.cells()];
     for (j, v) in values.iter().enumerate() {
         for (t, &x) in v.iter().enumerate() {
@@ -292,11 +289,6 @@ pub fn per_task_to_cells(values: &[Vec<f32>], layout: &Layout) -> Vec<f32> {
 pub fn tensor_to_per_task(x: &Tensor, layout: &Layout) -> Vec<Vec<f32>> {
     let flat = Vec::<f32>::try_from(x.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]))
         .expect("floats");
-    cells_to_per_task(&flat, layout)
-}
-
-/// Time-major cells of `layout` → per-task host vectors.
-pub fn cells_to_per_task(flat: &[f32], layout: &Layout) -> Vec<Vec<f32>> {
     layout
         .lengths
         .iter()

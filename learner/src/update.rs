@@ -22,7 +22,7 @@ use common::rollout::TaskTrajectory;
 use minigrid::splitmix::SplitMix64;
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::batch::{per_task_to_cells, per_task_to_tensor, tensor_to_per_task, Layout, TaskBatch};
+use crate::batch::{per_task_to_tensor, tensor_to_per_task, Layout, TaskBatch};
 use crate::buffer::TaskBuffer;
 use crate::config::{TrainConfig, ValueTarget};
 use crate::exploration::{bebold_bonus, first_visit, hyperx_weight, Rnd};
@@ -969,23 +969,17 @@ fn episode_index(batch: &TaskBatch, device: Device) -> Tensor {
 /// `[T, B]` int64 ids of every step's episode, distinct for every (task,
 /// episode) of the batch, so tasks packed in one lane never share one.
 fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
-    let mut base = 0i64;
-    let ids: Vec<f32> = {
-        let per_task: Vec<Vec<f32>> = batch
-            .host_episode
-            .iter()
-            .map(|v| {
-                let ids = v.iter().map(|&e| (base + i64::from(e)) as f32).collect();
-                base += v.last().map_or(0, |&e| i64::from(e) + 1);
-                ids
-            })
-            .collect();
-        per_task_to_cells(&per_task, &batch.layout)
-    };
-    Tensor::from_slice(&ids)
-        .reshape([batch.t_len, batch.b])
-        .to_device(device)
-        .to_kind(Kind::Int64)
+    let mut base = 0u32;
+    let ids: Vec<Vec<f32>> = batch
+        .host_episode
+        .iter()
+        .map(|v| {
+            let first = base;
+            base += v.last().map_or(0, |&e| e + 1);
+            v.iter().map(|&e| (first + e) as f32).collect()
+        })
+        .collect();
+    per_task_to_tensor(&ids, &batch.layout, device).to_kind(Kind::Int64)
 }
 
 #[cfg(test)]
