@@ -4,6 +4,8 @@
 
 use std::future::Future;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, Context, Result};
@@ -288,8 +290,8 @@ impl Args {
 }
 
 /// Runs the learner in the mode `args` select. `shutdown` stops a serving
-/// learner (after the update in progress and a final checkpoint); the binary
-/// passes the stop signals, a test a channel.
+/// or in-process learner (after the update in progress and a final
+/// checkpoint); the binary passes the stop signals, a test a channel.
 pub fn run(args: Args, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
     match args.mode() {
         Mode::Command(command) => run_command(command, &args),
@@ -313,7 +315,7 @@ pub fn run(args: Args, shutdown: impl Future<Output = ()> + Send + 'static) -> R
             common::out!("{}", agent.describe());
             Ok(())
         }
-        Mode::InProcess => run_in_process(&args),
+        Mode::InProcess => run_in_process(&args, stop_flag(shutdown)?),
         Mode::Serve => {
             let cfg = resolve_config(&args)?;
             let listeners = Listeners::bind(args.port, args.metrics_port)?;
@@ -381,8 +383,33 @@ fn run_command(command: &Command, args: &Args) -> Result<()> {
     }
 }
 
-/// `--in-process`: trains in this process and prints the progress lines.
-fn run_in_process(args: &Args) -> Result<()> {
+/// A flag set when `shutdown` completes, watched by a thread of its own: the
+/// in-process trainer is synchronous and polls it between rounds and updates.
+/// The thread's runtime lives on after that, for the tasks `shutdown`
+/// spawned (the binary's "second signal exits at once").
+fn stop_flag(shutdown: impl Future<Output = ()> + Send + 'static) -> Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the signal thread's runtime")?;
+    std::thread::Builder::new()
+        .name("stop-signal".into())
+        .spawn(move || {
+            runtime.block_on(async move {
+                shutdown.await;
+                flag.store(true, Ordering::SeqCst);
+                std::future::pending::<()>().await
+            })
+        })
+        .context("starting the signal thread")?;
+    Ok(stop)
+}
+
+/// `--in-process`: trains in this process and prints the progress lines,
+/// until the budget or `stop`.
+fn run_in_process(args: &Args, stop: Arc<AtomicBool>) -> Result<()> {
     let cfg = resolve_config(args)?;
     let device = common::edge::parse_device(&args.device)?;
     let run_dir = run_dir(args, &cfg);
@@ -401,11 +428,19 @@ fn run_in_process(args: &Args) -> Result<()> {
             every: args.checkpoint_every,
             keep: args.keep_checkpoints as usize,
         },
+        stop,
     };
     let summary = crate::trainer::train_in_process(cfg, &run_dir, device, &opts, |line| {
         common::outln!("{line}")
     })?;
-    if let Some(last) = summary.curve.last() {
+    if summary.stopped {
+        common::outln!(
+            "stopped: {} frames, {} updates in {:.0} s; the checkpoint is current, --resume goes on",
+            summary.frames,
+            summary.updates,
+            summary.seconds
+        );
+    } else if let Some(last) = summary.curve.last() {
         let rets: Vec<String> = last
             .eval
             .returns

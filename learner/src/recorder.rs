@@ -444,6 +444,7 @@ mod tests {
         let opts = InProcessOptions {
             resume: false,
             checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+            ..Default::default()
         };
         let done = train_in_process(tiny(1500), &dir, Device::Cpu, &opts, |_| {});
         checkpoint::FAIL_SAVE_AT.with(|f| f.set(None));
@@ -458,6 +459,54 @@ mod tests {
         std::fs::remove_dir_all(&dir).ok();
     }
 
+    /// A stop request (the binary's SIGTERM) ends the run at the next
+    /// boundary with a checkpoint of the last update even when the schedule
+    /// writes none (`every: 0`), and no final evaluation; `--resume` goes on
+    /// from that update.
+    #[test]
+    fn a_stopped_in_process_run_checkpoints_its_last_update_and_resumes_from_it() {
+        use std::sync::atomic::Ordering;
+        let dir = std::env::temp_dir().join(format!("bimrl-stop-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let opts = InProcessOptions {
+            resume: true,
+            checkpoints: CheckpointPolicy { every: 0, keep: 10 },
+            ..Default::default()
+        };
+        let stop = opts.stop.clone();
+        let mut lines = Vec::new();
+        let first = train_in_process(tiny(100_000), &dir, Device::Cpu, &opts, |line| {
+            if line.starts_with("update     2 ") {
+                stop.store(true, Ordering::SeqCst);
+            }
+            lines.push(line.to_owned());
+        })
+        .expect("run");
+        assert!(first.stopped, "{lines:?}");
+        assert_eq!(first.updates, 2, "stops at the next boundary: {lines:?}");
+        assert!(lines
+            .last()
+            .is_some_and(|l| l.starts_with("stop requested")));
+        let kept: Vec<u64> = checkpoint::list(&dir).iter().map(|(u, _)| *u).collect();
+        assert_eq!(kept, [2]);
+        assert!(!dir.join(FINAL_EVAL_FILE).exists() && first.final_eval.is_none());
+        opts.stop.store(false, Ordering::SeqCst);
+        let mut resumed = String::new();
+        let again = train_in_process(tiny(first.frames + 1), &dir, Device::Cpu, &opts, |line| {
+            if resumed.is_empty() {
+                resumed = line.to_owned();
+            }
+        })
+        .expect("resumed run");
+        assert!(resumed.contains("(update 2, "), "{resumed}");
+        assert!(!again.stopped && again.updates > 2);
+        assert!(dir.join(FINAL_EVAL_FILE).is_file());
+        let updates = column(&dir.join("metrics.csv"), "updates");
+        let want: Vec<String> = (1..=again.updates).map(|u| u.to_string()).collect();
+        assert_eq!(updates, want);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     #[test]
     fn a_resumed_run_refuses_csvs_of_other_columns() {
         let dir = std::env::temp_dir().join(format!("bimrl-csv-cols-{}", std::process::id()));
@@ -465,6 +514,7 @@ mod tests {
         let opts = InProcessOptions {
             resume: true,
             checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+            ..Default::default()
         };
         let first = train_in_process(tiny(800), &dir, Device::Cpu, &opts, |_| {}).expect("run");
         let csv = dir.join("metrics.csv");
@@ -485,6 +535,7 @@ mod tests {
         let opts = InProcessOptions {
             resume: true,
             checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+            ..Default::default()
         };
         // Empty-5x5 tasks are ≤ 400 steps: 3 updates of 2 tasks fit 1500 frames.
         let first = train_in_process(tiny(1500), &dir, Device::Cpu, &opts, |_| {}).expect("run");
@@ -534,6 +585,7 @@ mod tests {
         let opts = InProcessOptions {
             resume: true,
             checkpoints: CheckpointPolicy { every: 1, keep: 10 },
+            ..Default::default()
         };
         let cfg = |frames| {
             let mut cfg = tiny(frames);

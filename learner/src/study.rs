@@ -468,10 +468,19 @@ async fn supervise(
             _ = tokio::signal::ctrl_c() => true,
         };
         if stop {
-            common::outln!("\nstopping: the runs resume from their checkpoints next time");
-            for (i, mut child) in children.drain(..) {
+            common::outln!(
+                "\nstopping: each run checkpoints after its update in progress (up to {} s; \
+                 a second signal kills them now) and resumes from there next time",
+                STOP_GRACE.as_secs()
+            );
+            #[cfg(unix)]
+            stop_children(&mut children, &mut term).await;
+            #[cfg(not(unix))]
+            for (_, child) in children.iter_mut() {
                 let _ = child.start_kill();
                 let _ = child.wait().await;
+            }
+            for (i, _) in children.drain(..) {
                 states[i] = RunState::Pending;
                 let _ = std::fs::remove_file(runs[i].dir(out).join(LOCK_FILE));
             }
@@ -504,6 +513,47 @@ async fn supervise(
             }
             let _ = std::io::stdout().flush();
             last_table = Instant::now();
+        }
+    }
+}
+
+/// How long a stopped study waits for its runs' final checkpoints (an update
+/// late in a BIMRL run takes ~30 s on a loaded core) before it kills them.
+const STOP_GRACE: Duration = Duration::from_secs(180);
+
+/// SIGTERM to every child (each finishes its update and checkpoints), then
+/// waits for them: up to [`STOP_GRACE`], or until another stop signal, after
+/// which the rest are killed.
+#[cfg(unix)]
+async fn stop_children(
+    children: &mut [(usize, tokio::process::Child)],
+    term: &mut tokio::signal::unix::Signal,
+) {
+    use nix::sys::signal::{kill, Signal};
+    use nix::unistd::Pid;
+    for (_, child) in children.iter() {
+        if let Some(pid) = child.id().and_then(|p| i32::try_from(p).ok()) {
+            let _ = kill(Pid::from_raw(pid), Signal::SIGTERM);
+        }
+    }
+    let all_exit = async {
+        for (_, child) in children.iter_mut() {
+            let _ = child.wait().await;
+        }
+    };
+    let interrupted = tokio::select! {
+        _ = all_exit => false,
+        _ = tokio::time::sleep(STOP_GRACE) => {
+            common::outln!("runs still busy after {} s: killing them", STOP_GRACE.as_secs());
+            true
+        }
+        _ = tokio::signal::ctrl_c() => true,
+        _ = term.recv() => true,
+    };
+    if interrupted {
+        for (_, child) in children.iter_mut() {
+            let _ = child.start_kill();
+            let _ = child.wait().await;
         }
     }
 }

@@ -7,6 +7,8 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -47,6 +49,9 @@ pub struct TrainSummary {
     pub final_eval: Option<EvalPair>,
     /// Wall-clock seconds.
     pub seconds: f64,
+    /// Stopped by [`InProcessOptions::stop`] before the budget (the newest
+    /// checkpoint is current: `--resume` goes on from here).
+    pub stopped: bool,
 }
 
 /// The `metrics.csv` columns read from an update's statistics: (column,
@@ -145,6 +150,11 @@ pub struct InProcessOptions {
     pub resume: bool,
     /// Checkpoint schedule.
     pub checkpoints: CheckpointPolicy,
+    /// Set from elsewhere (the binary's signal thread) to stop the run at
+    /// the next boundary between rounds and updates, with a checkpoint. A
+    /// round in progress is dropped: its task seeds are played again after
+    /// `--resume`, as after a crash.
+    pub stop: Arc<AtomicBool>,
 }
 
 impl Default for InProcessOptions {
@@ -152,6 +162,7 @@ impl Default for InProcessOptions {
         InProcessOptions {
             resume: false,
             checkpoints: CheckpointPolicy { every: 10, keep: 3 },
+            stop: Arc::default(),
         }
     }
 }
@@ -205,7 +216,13 @@ pub fn train_in_process(
     sampler.newness_k = cfg.sampler.newness_k;
     let start = Instant::now();
     let episodes = cfg.run.episodes_per_task;
+    let stop_requested = || opts.stop.load(Ordering::SeqCst);
+    let mut stopped = false;
     while learner.frames < cfg.run.total_frames {
+        if stop_requested() {
+            stopped = true;
+            break;
+        }
         let mut tasks = Vec::with_capacity(cfg.sampler.tasks_per_update);
         let version = learner.version();
         let played = sampler.run_round(&learner.agent.model, version, cfg.round_budget(), |t| {
@@ -213,6 +230,10 @@ pub fn train_in_process(
         });
         if let Err(err) = played {
             return Err(post_mortem(&learner, run_dir, err.into()));
+        }
+        if stop_requested() {
+            stopped = true;
+            break;
         }
         let train_returns = train_returns(&tasks, episodes);
         let stats = learner.update(&tasks);
@@ -247,6 +268,12 @@ pub fn train_in_process(
             stats.get("losses/total").copied().unwrap_or(f64::NAN),
         ));
     }
+    if stopped {
+        log(&format!(
+            "stop requested: checkpointing at update {} ({} frames)",
+            learner.updates, learner.frames
+        ));
+    }
     let final_eval = recorder.finish(&learner)?;
     Ok(TrainSummary {
         frames: learner.frames,
@@ -254,6 +281,7 @@ pub fn train_in_process(
         curve: recorder.curve().to_vec(),
         final_eval,
         seconds: start.elapsed().as_secs_f64(),
+        stopped,
     })
 }
 

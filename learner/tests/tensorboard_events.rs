@@ -115,6 +115,7 @@ fn event_files_hold_the_csv_scalars_and_survive_a_resume_from_an_older_checkpoin
     let opts = InProcessOptions {
         resume: true,
         checkpoints: CheckpointPolicy { every: 2, keep: 10 },
+        ..Default::default()
     };
     let first = train_in_process(tiny(1500), &dir, Device::Cpu, &opts, |_| {}).expect("run 1");
     assert!(first.updates >= 3, "{} updates", first.updates);

@@ -49,6 +49,7 @@ fn a_run_dir_plays_back_as_a_gif_of_every_step() {
     let opts = InProcessOptions {
         resume: false,
         checkpoints: CheckpointPolicy { every: 1, keep: 2 },
+        ..Default::default()
     };
     train_in_process(tiny(300), &dir, Device::Cpu, &opts, |_| {}).expect("training");
     assert!(dir.join("final/model.json").is_file());

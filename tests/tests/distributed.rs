@@ -511,6 +511,82 @@ fn a_sigtermed_learner_checkpoints_and_resumes_and_its_actor_reconnects() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `learner --in-process` stopped by SIGTERM: it finishes the update in
+/// progress, writes a checkpoint although its schedule writes none, and
+/// exits 0; `--resume` goes on from that update, and SIGINT stops it the
+/// same way (the binary's signals reach the synchronous trainer).
+#[test]
+fn an_in_process_run_stops_on_a_signal_with_a_checkpoint_and_resumes() {
+    let _turn = serial();
+    let dir = scratch("in-process-stop");
+    let config = dir.join("tiny.toml");
+    std::fs::write(&config, TINY).expect("config");
+    let run = dir.join("run");
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = [
+            "--in-process",
+            "--variant",
+            "rl2",
+            "--checkpoint-every",
+            "0",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend([
+            "--config".into(),
+            config.display().to_string(),
+            "--run-dir".into(),
+            run.display().to_string(),
+        ]);
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let last_checkpoint = || {
+        let (saved, path) = learner::checkpoint::list(&run)
+            .last()
+            .cloned()
+            .expect("a checkpoint");
+        let meta = learner::checkpoint::read_meta(&path).expect("meta");
+        assert_eq!(meta.updates, saved, "{meta:?}");
+        (saved, path)
+    };
+    let mut first = Proc::spawn(&binaries().0, &args(&[]), &dir.join("first.log"), "first");
+    first.wait_line("update     2 ", Duration::from_secs(120));
+    assert!(
+        learner::checkpoint::list(&run).is_empty(),
+        "none on schedule"
+    );
+    first.signal("-TERM");
+    let status = first.wait_exit(Duration::from_secs(60));
+    assert!(status.success(), "exit status {status:?}");
+    first.wait_line("stopped: ", Duration::from_secs(1));
+    let (saved, path) = last_checkpoint();
+    assert!(saved >= 2, "checkpoint at update {saved}");
+    assert!(!run.join("final_eval.csv").exists());
+
+    let mut second = Proc::spawn(
+        &binaries().0,
+        &args(&["--resume"]),
+        &dir.join("second.log"),
+        "second",
+    );
+    second.wait_line(
+        &format!("resumed from {}", path.display()),
+        Duration::from_secs(30),
+    );
+    second.wait_line(
+        &format!("update {:>5} ", saved + 1),
+        Duration::from_secs(120),
+    );
+    second.signal("-INT");
+    assert!(second.wait_exit(Duration::from_secs(60)).success());
+    second.wait_line("stopped: ", Duration::from_secs(1));
+    let (resaved, _) = last_checkpoint();
+    assert!(resaved > saved, "{resaved} <= {saved}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 async fn next_outcome(sender: &mut actor::client::TrajectorySender) -> actor::client::Outcome {
     tokio::time::timeout(Duration::from_secs(10), sender.next_outcome())
         .await
@@ -731,6 +807,12 @@ fn a_study_survives_interruption_resumes_and_reports() {
         assert!(
             !run_dir(s).join("final_eval.csv").exists(),
             "seed {s} finished too early"
+        );
+        // SIGTERMed, not killed: the run checkpointed on its way out.
+        let log = std::fs::read_to_string(run_dir(s).join("train.log")).expect("log");
+        assert!(
+            log.contains("stop requested: checkpointing"),
+            "seed {s}:\n{log}"
         );
     }
     let mut second = Proc::spawn(
