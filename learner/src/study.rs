@@ -448,6 +448,17 @@ async fn supervise(
                 break;
             };
             let run = &runs[i];
+            // Another study may have started or finished it since this one
+            // looked (two studies over overlapping runs must not share a dir).
+            let dir = run.dir(out);
+            if dir.join(FINAL_EVAL_FILE).is_file() {
+                states[i] = RunState::Done;
+                continue;
+            }
+            if let Some(pid) = live_lock(&dir) {
+                states[i] = RunState::Busy(pid);
+                continue;
+            }
             let child = spawn_run(spec, run, out, &opts.learner_bin)
                 .with_context(|| format!("starting run {}", run.label()))?;
             states[i] = RunState::Running;

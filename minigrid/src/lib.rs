@@ -10,6 +10,7 @@ pub mod action;
 pub mod env;
 pub mod grid;
 pub mod meta;
+pub mod planner;
 pub mod registry;
 pub mod render;
 pub mod rng;

@@ -761,6 +761,66 @@ fn the_full_bimrl_model_trains_across_the_wire() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Two studies over the same runs: a run another process locked after this
+/// study started is left to it (not trained twice in one dir), and the study
+/// ends when its own runs do.
+#[test]
+fn a_study_leaves_a_run_another_process_took_meanwhile() {
+    let _turn = serial();
+    let dir = scratch("study-busy");
+    let spec = dir.join("study.toml");
+    std::fs::write(
+        &spec,
+        "name = \"busy\"\nout_dir = \"runs\"\nframes = 1500\neval_tasks = 2\nfinal_tasks = 2\n\
+         eval_every_updates = 1\ncheckpoint_every = 1\n\
+         [[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\nseeds = [1, 2]\n\
+         [overrides.sampler]\nnum_envs = 4\ntasks_per_update = 4\n\
+         [overrides.ppo]\nminibatches = 1\nepochs = 1\n",
+    )
+    .expect("spec");
+    let run_dir = |seed: u32| dir.join(format!("runs/MiniGrid-Empty-5x5-v0/rl2/seed-{seed}"));
+    let mut study = Proc::spawn(
+        &binaries().0,
+        &[
+            "study".to_owned(),
+            spec.display().to_string(),
+            "--jobs".to_owned(),
+            "1".to_owned(),
+            "--table-every".to_owned(),
+            "1".to_owned(),
+        ],
+        &dir.join("study.log"),
+        "study",
+    );
+    study.wait_line("study \"busy\": 2 runs (0 done)", Duration::from_secs(30));
+    // Seed 1 runs (one job); "another study" (this live test process) takes
+    // seed 2 before seed 1 is done.
+    assert!(!run_dir(1).join("final_eval.csv").exists(), "too quick");
+    std::fs::create_dir_all(run_dir(2)).expect("dir");
+    std::fs::write(
+        run_dir(2).join("train.lock"),
+        format!("{}\n", std::process::id()),
+    )
+    .expect("lock");
+    let status = study.wait_exit(Duration::from_secs(300));
+    assert!(status.success(), "{status:?}");
+    assert!(run_dir(1).join("final_eval.csv").is_file());
+    assert!(
+        !run_dir(2).join("train.log").exists(),
+        "seed 2 was started beside its owner"
+    );
+    // The final table names the owner.
+    let pid = format!("pid {}", std::process::id());
+    let lines = study.lines.lock().expect("lines").clone();
+    assert!(
+        lines
+            .iter()
+            .any(|l| l.contains("rl2 s2") && l.contains(&pid)),
+        "{lines:#?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A tiny study of 2 runs: interrupted with SIGTERM once both have a
 /// checkpoint, started again (they resume, finish, and their CSVs hold one
 /// row per update), started a third time (nothing left to run), reported.

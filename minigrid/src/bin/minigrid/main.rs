@@ -5,6 +5,7 @@
 
 mod bench;
 mod demo;
+mod oracle;
 mod records;
 mod render_png;
 
@@ -85,6 +86,25 @@ enum Command {
         #[arg(long)]
         render: Option<std::path::PathBuf>,
     },
+    /// The best return each layout allows: shortest solutions by
+    /// breadth-first search (what an agent that knew the whole layout would
+    /// score; a meta-RL agent's later episodes cannot beat it). The study's
+    /// final evaluation plays seeds 282574488338432-282574488338631
+    /// (2^48 + 2^40 + 0..200).
+    Oracle {
+        /// Registered env id.
+        #[arg(long)]
+        env: String,
+        /// Seeds, e.g. "0-199" or "3,5,8-10".
+        #[arg(long)]
+        seeds: String,
+        /// Give up on a layout after this many distinct states.
+        #[arg(long, default_value_t = 5_000_000)]
+        max_states: usize,
+        /// Print one line per seed too.
+        #[arg(long)]
+        per_seed: bool,
+    },
     /// List the registered env ids with their sizes and max_steps.
     List,
 }
@@ -155,6 +175,15 @@ fn run(cli: Cli) -> Result<()> {
                 bail!("--episodes must be at least 1");
             }
             demo::run(spec, tasks, episodes, render.as_deref())
+        }
+        Command::Oracle {
+            env,
+            seeds,
+            max_states,
+            per_seed,
+        } => {
+            let spec = minigrid::lookup(&env)?;
+            oracle::run(spec, &parse_seeds(&seeds)?, max_states, per_seed)
         }
         Command::List => {
             for spec in minigrid::REGISTRY {
