@@ -13,16 +13,6 @@ use super::action::Action;
 use super::env::MiniGridEnv;
 use super::grid::WorldObj;
 
-/// The actions a search tries (`Done` never changes a state).
-const MOVES: [Action; 6] = [
-    Action::Left,
-    Action::Right,
-    Action::Forward,
-    Action::Pickup,
-    Action::Drop,
-    Action::Toggle,
-];
-
 /// A shortest way to success.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Solution {
@@ -96,7 +86,8 @@ pub fn shortest_solution(
         if state.step_count() >= max_steps {
             continue;
         }
-        for action in MOVES {
+        // `Done` never changes a state.
+        for action in Action::ALL.into_iter().filter(|&a| a != Action::Done) {
             let mut next = state.clone();
             let step = next.step(action);
             if step.terminated {

@@ -761,6 +761,18 @@ fn the_full_bimrl_model_trains_across_the_wire() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A study spec of RL² on Empty-5x5, seeds 1 and 2, tiny updates, a
+/// checkpoint and an evaluation of 2 tasks after every update.
+fn tiny_study(name: &str, frames: u64, final_tasks: usize) -> String {
+    format!(
+        "name = \"{name}\"\nout_dir = \"runs\"\nframes = {frames}\neval_tasks = 2\n\
+         final_tasks = {final_tasks}\neval_every_updates = 1\ncheckpoint_every = 1\n\
+         [[group]]\ntasks = [\"{ENV}\"]\nvariants = [\"rl2\"]\nseeds = [1, 2]\n\
+         [overrides.sampler]\nnum_envs = 4\ntasks_per_update = 4\n\
+         [overrides.ppo]\nminibatches = 1\nepochs = 1\n"
+    )
+}
+
 /// Two studies over the same runs: a run another process locked after this
 /// study started is left to it (not trained twice in one dir), and the study
 /// ends when its own runs do.
@@ -769,16 +781,8 @@ fn a_study_leaves_a_run_another_process_took_meanwhile() {
     let _turn = serial();
     let dir = scratch("study-busy");
     let spec = dir.join("study.toml");
-    std::fs::write(
-        &spec,
-        "name = \"busy\"\nout_dir = \"runs\"\nframes = 1500\neval_tasks = 2\nfinal_tasks = 2\n\
-         eval_every_updates = 1\ncheckpoint_every = 1\n\
-         [[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\nseeds = [1, 2]\n\
-         [overrides.sampler]\nnum_envs = 4\ntasks_per_update = 4\n\
-         [overrides.ppo]\nminibatches = 1\nepochs = 1\n",
-    )
-    .expect("spec");
-    let run_dir = |seed: u32| dir.join(format!("runs/MiniGrid-Empty-5x5-v0/rl2/seed-{seed}"));
+    std::fs::write(&spec, tiny_study("busy", 1500, 2)).expect("spec");
+    let run_dir = |seed: u32| dir.join(format!("runs/{ENV}/rl2/seed-{seed}"));
     let mut study = Proc::spawn(
         &binaries().0,
         &[
@@ -829,16 +833,8 @@ fn a_study_survives_interruption_resumes_and_reports() {
     let _turn = serial();
     let dir = scratch("study");
     let spec = dir.join("study.toml");
-    std::fs::write(
-        &spec,
-        "name = \"tiny\"\nout_dir = \"runs\"\nframes = 6000\neval_tasks = 2\nfinal_tasks = 4\n\
-         eval_every_updates = 1\ncheckpoint_every = 1\n\
-         [[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\nseeds = [1, 2]\n\
-         [overrides.sampler]\nnum_envs = 4\ntasks_per_update = 4\n\
-         [overrides.ppo]\nminibatches = 1\nepochs = 1\n",
-    )
-    .expect("spec");
-    let run_dir = |seed: u32| dir.join(format!("runs/MiniGrid-Empty-5x5-v0/rl2/seed-{seed}"));
+    std::fs::write(&spec, tiny_study("tiny", 6000, 4)).expect("spec");
+    let run_dir = |seed: u32| dir.join(format!("runs/{ENV}/rl2/seed-{seed}"));
     let args = |extra: &[&str]| -> Vec<String> {
         let mut a = vec!["study".to_owned(), spec.display().to_string()];
         a.extend(extra.iter().map(|s| s.to_string()));
