@@ -288,6 +288,18 @@ fn live_lock(dir: &Path) -> Option<u32> {
     Path::new(&format!("/proc/{pid}")).exists().then_some(pid)
 }
 
+/// A run's state as its dir shows it: finished, locked by a live process,
+/// or to be (re)started.
+fn state_on_disk(dir: &Path) -> RunState {
+    if dir.join(FINAL_EVAL_FILE).is_file() {
+        RunState::Done
+    } else if let Some(pid) = live_lock(dir) {
+        RunState::Busy(pid)
+    } else {
+        RunState::Pending
+    }
+}
+
 /// Options of `learner study`.
 #[derive(Clone, Debug)]
 pub struct StudyOptions {
@@ -380,19 +392,7 @@ pub fn run_study(spec_path: &Path, opts: &StudyOptions) -> Result<()> {
         .or(spec.jobs)
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .max(1);
-    let mut states: Vec<RunState> = runs
-        .iter()
-        .map(|r| {
-            let dir = r.dir(&out);
-            if dir.join(FINAL_EVAL_FILE).is_file() {
-                RunState::Done
-            } else if let Some(pid) = live_lock(&dir) {
-                RunState::Busy(pid)
-            } else {
-                RunState::Pending
-            }
-        })
-        .collect();
+    let mut states: Vec<RunState> = runs.iter().map(|r| state_on_disk(&r.dir(&out))).collect();
     common::outln!(
         "study {:?}: {} runs ({} done), {} at a time, run dirs under {}",
         spec.name,
@@ -450,13 +450,9 @@ async fn supervise(
             let run = &runs[i];
             // Another study may have started or finished it since this one
             // looked (two studies over overlapping runs must not share a dir).
-            let dir = run.dir(out);
-            if dir.join(FINAL_EVAL_FILE).is_file() {
-                states[i] = RunState::Done;
-                continue;
-            }
-            if let Some(pid) = live_lock(&dir) {
-                states[i] = RunState::Busy(pid);
+            let seen = state_on_disk(&run.dir(out));
+            if seen != RunState::Pending {
+                states[i] = seen;
                 continue;
             }
             let child = spawn_run(spec, run, out, &opts.learner_bin)

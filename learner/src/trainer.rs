@@ -217,12 +217,7 @@ pub fn train_in_process(
     let start = Instant::now();
     let episodes = cfg.run.episodes_per_task;
     let stop_requested = || opts.stop.load(Ordering::SeqCst);
-    let mut stopped = false;
-    while learner.frames < cfg.run.total_frames {
-        if stop_requested() {
-            stopped = true;
-            break;
-        }
+    while learner.frames < cfg.run.total_frames && !stop_requested() {
         let mut tasks = Vec::with_capacity(cfg.sampler.tasks_per_update);
         let version = learner.version();
         let played = sampler.run_round(&learner.agent.model, version, cfg.round_budget(), |t| {
@@ -232,7 +227,6 @@ pub fn train_in_process(
             return Err(post_mortem(&learner, run_dir, err.into()));
         }
         if stop_requested() {
-            stopped = true;
             break;
         }
         let train_returns = train_returns(&tasks, episodes);
@@ -268,6 +262,8 @@ pub fn train_in_process(
             stats.get("losses/total").copied().unwrap_or(f64::NAN),
         ));
     }
+    // Errors return early, so short of the budget means stopped.
+    let stopped = learner.frames < cfg.run.total_frames;
     if stopped {
         log(&format!(
             "stop requested: checkpointing at update {} ({} frames)",
