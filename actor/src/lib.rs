@@ -92,6 +92,10 @@ pub struct Args {
     /// give every actor its own for reproducible, disjoint training seeds.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Stop when the process that started this actor exits (`learner
+    /// study` starts its distributed runs' actors so).
+    #[arg(long)]
+    pub exit_with_parent: bool,
 }
 
 /// `hostname-pid`.

@@ -6,9 +6,14 @@ use clap::Parser;
 fn main() {
     common::edge::init_tracing();
     let args = actor::Args::parse();
-    let shutdown = async {
-        common::edge::stop_signal().await;
-        tracing::info!("signal received");
+    let with_parent = args.exit_with_parent;
+    let shutdown = async move {
+        tokio::select! {
+            _ = common::edge::stop_signal() => tracing::info!("signal received"),
+            _ = common::edge::parent_exit(), if with_parent => {
+                tracing::info!("the process that started this actor has exited");
+            }
+        }
     };
     if let Err(err) = actor::run(args, shutdown) {
         eprintln!("error: {err:#}");

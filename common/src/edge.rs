@@ -127,6 +127,26 @@ pub async fn stop_signal() {
     }
 }
 
+/// Resolves once the process that started this one has exited (the
+/// process is then re-parented, so its parent id changes; polled every
+/// second). A supervisor that dies without a word — `learner study` killed
+/// with SIGKILL — thereby stops the children that only it tied together.
+/// Never resolves where there are no parent ids (non-unix).
+pub async fn parent_exit() {
+    #[cfg(unix)]
+    {
+        let first = std::os::unix::process::parent_id();
+        loop {
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            if std::os::unix::process::parent_id() != first {
+                return;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    std::future::pending::<()>().await
+}
+
 /// A terminal's Ctrl-C reaches the whole process group, and a wrapper script
 /// forwarding it sends a second signal right after: signals this close to the
 /// first are the same stop request.

@@ -116,6 +116,11 @@ pub struct Args {
     /// SERVING, 1 otherwise (also on no answer within 3 s). Trains nothing.
     #[arg(long, value_name = "URL")]
     pub health_check: Option<String>,
+    /// Stop as on SIGTERM (finish the update, checkpoint) when the process
+    /// that started this learner exits (`learner study` starts its
+    /// distributed runs' learners so).
+    #[arg(long)]
+    pub exit_with_parent: bool,
 }
 
 /// The subcommands; without one, `learner` trains one run.
@@ -343,7 +348,12 @@ fn run_command(command: &Command, args: &Args) -> Result<()> {
                     variants: variants.clone(),
                     seeds: seeds.clone(),
                 },
-                learner_bin: std::env::current_exe().context("locating the learner binary")?,
+                binaries: {
+                    let learner = std::env::current_exe().context("locating the learner binary")?;
+                    let actor =
+                        learner.with_file_name(format!("actor{}", std::env::consts::EXE_SUFFIX));
+                    crate::study::Binaries { learner, actor }
+                },
                 table_every: Duration::from_secs(*table_every),
                 dry_run: *dry_run,
             };

@@ -10,9 +10,19 @@ fn main() {
     let args = learner::Args::parse();
     // SIGINT/SIGTERM stop a serving learner after the update in progress and
     // a final checkpoint; a second signal exits at once.
-    let shutdown = async {
-        common::edge::stop_signal().await;
-        tracing::info!("signal received: finishing the current update, then checkpointing");
+    let with_parent = args.exit_with_parent;
+    let shutdown = async move {
+        tokio::select! {
+            _ = common::edge::stop_signal() => {
+                tracing::info!("signal received: finishing the current update, then checkpointing");
+            }
+            _ = common::edge::parent_exit(), if with_parent => {
+                tracing::info!(
+                    "the process that started this learner has exited: finishing the current \
+                     update, then checkpointing"
+                );
+            }
+        }
         tokio::spawn(common::edge::exit_on_another_signal(
             Instant::now(),
             "second signal: exiting without a final checkpoint",

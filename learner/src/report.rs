@@ -178,7 +178,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
         by_task
             .entry(run.task.clone())
             .or_default()
-            .entry(run.variant.clone())
+            .entry(run.method())
             .or_default()
             .push(data);
     }
@@ -196,6 +196,14 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
         spec_path.display(),
         rel(&out)
     );
+    if spec.runs().iter().any(|r| r.actors > 0) {
+        let _ = writeln!(
+            md,
+            "A method named `VARIANT-grpc-1actor` (or `-Nactors`) is that variant trained \
+             through the distributed path: a learner serving gRPC on a local port and that many \
+             actor processes, under the same config and budget as the in-process runs.\n"
+        );
+    }
     let _ = writeln!(
         md,
         "Code: commit `{}`; each run's resolved config is `config.toml` in its run dir.\n",

@@ -4,13 +4,15 @@
 //! (task, variant, seed). It survives interruption: started again it skips
 //! finished runs (those with a `final_eval.csv`) and resumes unfinished ones
 //! from their newest checkpoint. While it runs it shows a table of the runs.
-//! A bad spec is refused before anything starts, naming the field.
+//! A bad spec is refused before anything starts, naming the field. A group
+//! with `actors = N` trains through the distributed path instead: a learner
+//! child serving gRPC on a local port and N actor children (`procs`).
 
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
+use std::future::Future;
 use std::io::{IsTerminal, Write as _};
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -18,6 +20,11 @@ use serde::Deserialize;
 
 use crate::config::TrainConfig;
 use crate::recorder::FINAL_EVAL_FILE;
+
+mod procs;
+
+pub use procs::Binaries;
+use procs::RunProcs;
 
 /// One group of the grid: every task × variant × seed.
 #[derive(Clone, Debug, Deserialize)]
@@ -31,6 +38,9 @@ pub struct StudyGroup {
     pub seeds: Vec<i64>,
     /// Frame budget of this group's runs (default: the study's).
     pub frames: Option<u64>,
+    /// Train through the distributed path: a learner serving gRPC on a
+    /// local port and this many actor processes (default: in-process).
+    pub actors: Option<usize>,
 }
 
 /// A study spec (TOML).
@@ -71,18 +81,35 @@ pub struct StudyRun {
     pub seed: i64,
     /// Frame budget.
     pub frames: u64,
+    /// Actor processes feeding a gRPC learner; 0 = in-process.
+    pub actors: usize,
 }
 
 impl StudyRun {
-    /// Its run dir under `out`: `OUT/TASK/VARIANT/seed-S`.
+    /// What the report and the `--variants` filter call it: the variant, or
+    /// for a distributed run `VARIANT-grpc-Nactor(s)`.
+    pub fn method(&self) -> String {
+        match self.actors {
+            0 => self.variant.clone(),
+            1 => format!("{}-grpc-1actor", self.variant),
+            n => format!("{}-grpc-{n}actors", self.variant),
+        }
+    }
+
+    /// Its run dir under `out`: `OUT/TASK/METHOD/seed-S`.
     pub fn dir(&self, out: &Path) -> PathBuf {
         out.join(&self.task)
-            .join(&self.variant)
+            .join(self.method())
             .join(format!("seed-{}", self.seed))
     }
 
     fn label(&self) -> String {
-        format!("{} {} s{}", short_task(&self.task), self.variant, self.seed)
+        format!(
+            "{} {} s{}",
+            short_task(&self.task),
+            self.method(),
+            self.seed
+        )
     }
 }
 
@@ -130,6 +157,12 @@ impl StudySpec {
             if group.frames == Some(0) {
                 bail!("group[{g}].frames = 0: a positive frame budget is needed");
             }
+            if group.actors == Some(0) {
+                bail!(
+                    "group[{g}].actors = 0: a distributed run needs at least one actor \
+                     (leave `actors` out to train in-process)"
+                );
+            }
             for (i, task) in group.tasks.iter().enumerate() {
                 minigrid::lookup(task)
                     .map_err(|e| anyhow::anyhow!("group[{g}].tasks[{i}]: {e}"))?;
@@ -159,13 +192,15 @@ impl StudySpec {
             for task in &group.tasks {
                 for variant in &group.variants {
                     for &seed in &group.seeds {
-                        let key = (task.clone(), variant.clone(), seed);
+                        let actors = group.actors.unwrap_or(0);
+                        let key = (task.clone(), variant.clone(), seed, actors);
                         if set.insert(key) {
                             out.push(StudyRun {
                                 task: task.clone(),
                                 variant: variant.clone(),
                                 seed,
                                 frames: group.frames.unwrap_or(self.frames),
+                                actors,
                             });
                         }
                     }
@@ -307,8 +342,8 @@ pub struct StudyOptions {
     pub jobs: Option<usize>,
     /// Only these of the spec's runs (empty lists select all).
     pub only: RunFilter,
-    /// The `learner` binary the children run.
-    pub learner_bin: PathBuf,
+    /// The binaries the runs start.
+    pub binaries: Binaries,
     /// Seconds between table redraws when stdout is not a terminal.
     pub table_every: Duration,
     /// Only list the runs and their state.
@@ -321,7 +356,7 @@ pub struct StudyOptions {
 pub struct RunFilter {
     /// Env ids.
     pub tasks: Vec<String>,
-    /// Variants.
+    /// Methods: variants, or a distributed run's `VARIANT-grpc-…` name.
     pub variants: Vec<String>,
     /// Seeds.
     pub seeds: Vec<i64>,
@@ -355,11 +390,8 @@ impl RunFilter {
             &self.tasks,
             runs.iter().map(|r| &r.task).collect(),
         )?;
-        check(
-            "--variants",
-            &self.variants,
-            runs.iter().map(|r| &r.variant).collect(),
-        )?;
+        let methods: Vec<String> = runs.iter().map(StudyRun::method).collect();
+        check("--variants", &self.variants, methods.iter().collect())?;
         check(
             "--seeds",
             &self.seeds,
@@ -372,7 +404,7 @@ impl RunFilter {
             .into_iter()
             .filter(|r| {
                 takes(&self.tasks, &r.task)
-                    && takes(&self.variants, &r.variant)
+                    && takes(&self.variants, &r.method())
                     && takes(&self.seeds, &r.seed)
             })
             .collect())
@@ -435,7 +467,7 @@ async fn supervise(
     jobs: usize,
     opts: &StudyOptions,
 ) -> Result<()> {
-    let mut children: Vec<(usize, tokio::process::Child)> = Vec::new();
+    let mut children: Vec<(usize, RunProcs)> = Vec::new();
     let tty = std::io::stdout().is_terminal();
     let started = Instant::now();
     let mut last_table = Instant::now() - opts.table_every;
@@ -455,7 +487,7 @@ async fn supervise(
                 states[i] = seen;
                 continue;
             }
-            let child = spawn_run(spec, run, out, &opts.learner_bin)
+            let child = procs::spawn(spec, run, out, &opts.binaries)
                 .with_context(|| format!("starting run {}", run.label()))?;
             states[i] = RunState::Running;
             children.push((i, child));
@@ -481,12 +513,18 @@ async fn supervise(
                 STOP_GRACE.as_secs()
             );
             #[cfg(unix)]
-            stop_children(&mut children, &mut term).await;
+            stop_children(&mut children, async {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            })
+            .await;
             #[cfg(not(unix))]
-            for (_, child) in children.iter_mut() {
-                let _ = child.start_kill();
-                let _ = child.wait().await;
-            }
+            stop_children(&mut children, async {
+                let _ = tokio::signal::ctrl_c().await;
+            })
+            .await;
             for (i, _) in children.drain(..) {
                 states[i] = RunState::Pending;
                 let _ = std::fs::remove_file(runs[i].dir(out).join(LOCK_FILE));
@@ -496,14 +534,17 @@ async fn supervise(
         let mut k = 0;
         while k < children.len() {
             let (i, child) = &mut children[k];
-            match child.try_wait().context("watching a run")? {
-                Some(status) => {
+            match child.poll().await? {
+                Some((status, failure)) => {
                     let dir = runs[*i].dir(out);
                     let _ = std::fs::remove_file(dir.join(LOCK_FILE));
-                    states[*i] = if dir.join(FINAL_EVAL_FILE).is_file() {
-                        RunState::Done
-                    } else {
-                        RunState::Failed(format!("{status}; {}", last_line(&dir.join("train.log"))))
+                    states[*i] = match failure {
+                        Some(why) => RunState::Failed(why),
+                        None if dir.join(FINAL_EVAL_FILE).is_file() => RunState::Done,
+                        None => RunState::Failed(format!(
+                            "{status}; {}",
+                            last_line(&dir.join("train.log"))
+                        )),
                     };
                     children.swap_remove(k);
                 }
@@ -528,84 +569,32 @@ async fn supervise(
 /// late in a BIMRL run takes ~30 s on a loaded core) before it kills them.
 const STOP_GRACE: Duration = Duration::from_secs(180);
 
-/// SIGTERM to every child (each finishes its update and checkpoints), then
-/// waits for them: up to [`STOP_GRACE`], or until another stop signal, after
-/// which the rest are killed.
-#[cfg(unix)]
-async fn stop_children(
-    children: &mut [(usize, tokio::process::Child)],
-    term: &mut tokio::signal::unix::Signal,
-) {
-    use nix::sys::signal::{kill, Signal};
-    use nix::unistd::Pid;
-    for (_, child) in children.iter() {
-        if let Some(pid) = child.id().and_then(|p| i32::try_from(p).ok()) {
-            let _ = kill(Pid::from_raw(pid), Signal::SIGTERM);
-        }
+/// SIGTERM to every run's processes (each trainer finishes its update and
+/// checkpoints), then waits for them: up to [`STOP_GRACE`], or until
+/// another stop signal, after which the rest are killed.
+async fn stop_children(children: &mut [(usize, RunProcs)], again: impl Future<Output = ()>) {
+    for (_, procs) in children.iter() {
+        procs.signal_all();
     }
     let all_exit = async {
-        for (_, child) in children.iter_mut() {
-            let _ = child.wait().await;
+        for (_, procs) in children.iter_mut() {
+            procs.wait().await;
         }
     };
+    tokio::pin!(again);
     let interrupted = tokio::select! {
         _ = all_exit => false,
         _ = tokio::time::sleep(STOP_GRACE) => {
             common::outln!("runs still busy after {} s: killing them", STOP_GRACE.as_secs());
             true
         }
-        _ = tokio::signal::ctrl_c() => true,
-        _ = term.recv() => true,
+        _ = &mut again => true,
     };
     if interrupted {
-        for (_, child) in children.iter_mut() {
-            let _ = child.start_kill();
-            let _ = child.wait().await;
+        for (_, procs) in children.iter_mut() {
+            procs.kill().await;
         }
     }
-}
-
-/// Starts one run's training child: `learner --in-process` with the run's
-/// config, `--resume`, one libtorch thread, output into `RUN_DIR/train.log`.
-fn spawn_run(
-    spec: &StudySpec,
-    run: &StudyRun,
-    out: &Path,
-    bin: &Path,
-) -> Result<tokio::process::Child> {
-    let dir = run.dir(out);
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let cfg_path = dir.join("study-run.toml");
-    std::fs::write(&cfg_path, spec.run_config(run))
-        .with_context(|| format!("writing {}", cfg_path.display()))?;
-    let log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(dir.join("train.log"))
-        .context("opening train.log")?;
-    let mut cmd = tokio::process::Command::new(bin);
-    cmd.arg("--in-process")
-        .arg("--resume")
-        .arg("--variant")
-        .arg(&run.variant)
-        .arg("--config")
-        .arg(&cfg_path)
-        .arg("--run-dir")
-        .arg(&dir)
-        .arg("--checkpoint-every")
-        .arg(spec.checkpoint_every.unwrap_or(5).to_string())
-        .env("OMP_NUM_THREADS", "1")
-        .stdin(Stdio::null())
-        .stdout(log.try_clone().context("duplicating the log handle")?)
-        .stderr(log)
-        .kill_on_drop(true);
-    let child = cmd
-        .spawn()
-        .with_context(|| format!("running {}", bin.display()))?;
-    if let Some(pid) = child.id() {
-        std::fs::write(dir.join(LOCK_FILE), format!("{pid}\n")).context("writing the lock")?;
-    }
-    Ok(child)
 }
 
 fn last_line(path: &Path) -> String {
@@ -731,6 +720,41 @@ epochs = 1
     }
 
     #[test]
+    fn a_distributed_group_makes_runs_of_its_own_method_and_dir() {
+        let text = format!(
+            "{SPEC}[[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\n\
+             seeds = [1]\nactors = 1\n[[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\n\
+             variants = [\"rl2\"]\nseeds = [1]\nactors = 3\n"
+        );
+        let spec = StudySpec::parse(&text).expect("valid");
+        let runs = spec.runs();
+        assert_eq!(
+            runs.len(),
+            11,
+            "9 in-process + 2 distributed beside rl2 seed 1"
+        );
+        let grpc: Vec<&StudyRun> = runs.iter().filter(|r| r.actors > 0).collect();
+        assert_eq!(
+            grpc.iter().map(|r| r.method()).collect::<Vec<_>>(),
+            ["rl2-grpc-1actor", "rl2-grpc-3actors"]
+        );
+        assert_eq!(
+            grpc[0].dir(Path::new("o")),
+            Path::new("o/MiniGrid-Empty-5x5-v0/rl2-grpc-1actor/seed-1")
+        );
+        // The filter takes methods: the variant alone selects in-process runs.
+        let only = |m: &str| RunFilter {
+            variants: vec![m.into()],
+            ..RunFilter::default()
+        };
+        let picked = only("rl2-grpc-1actor").select(runs.clone()).expect("grpc");
+        assert_eq!(picked.len(), 1);
+        assert_eq!(picked[0].actors, 1);
+        let rl2 = only("rl2").select(runs).expect("rl2");
+        assert!(rl2.iter().all(|r| r.actors == 0), "{rl2:?}");
+    }
+
+    #[test]
     fn a_filter_selects_a_subset_and_refuses_values_the_spec_lacks() {
         let spec = StudySpec::parse(SPEC).expect("spec");
         let all = spec.runs();
@@ -774,6 +798,10 @@ epochs = 1
                 "group[1].seeds",
             ),
             (SPEC.replace("frames = 1000", "frames = 0"), "frames = 0"),
+            (
+                SPEC.replace("frames = 500", "frames = 500\nactors = 0"),
+                "group[1].actors = 0",
+            ),
             (SPEC.replace("epochs = 1", "epochs = 0"), "ppo.epochs"),
             (
                 SPEC.replace("name = \"t\"", "name = \"t\"\nbogus = 1"),

@@ -825,6 +825,103 @@ fn a_study_leaves_a_run_another_process_took_meanwhile() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Pids of the live processes whose command line holds `needle`.
+fn pids_with(needle: &str) -> Vec<u32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            std::fs::read(format!("/proc/{pid}/cmdline"))
+                .is_ok_and(|c| String::from_utf8_lossy(&c).contains(needle))
+        })
+        .collect()
+}
+
+/// A study group with `actors = 1` trains through a learner and an actor
+/// over gRPC: killed with SIGKILL, the study's learner checkpoints and both
+/// exit by themselves; started again it resumes the run, finishes it, stops
+/// the actor, and the report names the method.
+#[test]
+fn a_study_trains_a_run_through_a_learner_and_an_actor() {
+    let _turn = serial();
+    let dir = scratch("study-grpc");
+    let spec = dir.join("study.toml");
+    let text = tiny_study("grpc", 10_000, 2).replace("seeds = [1, 2]", "seeds = [1]\nactors = 1");
+    std::fs::write(&spec, text).expect("spec");
+    let run = dir.join(format!("runs/{ENV}/rl2-grpc-1actor/seed-1"));
+    let actor_id = "study-Empty-5x5-v0-rl2-grpc-1actor-s1-1";
+    let args = vec![
+        "study".to_owned(),
+        spec.display().to_string(),
+        "--table-every".to_owned(),
+        "1".to_owned(),
+    ];
+    let mut first = Proc::spawn(&binaries().0, &args, &dir.join("study-1.log"), "study-1");
+    first.wait_line("study \"grpc\": 1 runs (0 done)", Duration::from_secs(30));
+    wait_for(Duration::from_secs(300), "a checkpoint", || {
+        run.join("ckpt-1/meta.json").is_file()
+    });
+    assert!(!run.join("final_eval.csv").exists(), "finished too early");
+    let learner_pid: u32 = std::fs::read_to_string(run.join("train.lock"))
+        .expect("lock")
+        .trim()
+        .parse()
+        .expect("pid");
+    assert_eq!(pids_with(actor_id).len(), 1, "one actor");
+    first.signal("-KILL");
+    let _ = first.wait_exit(Duration::from_secs(10));
+    wait_for(Duration::from_secs(120), "the orphans to exit", || {
+        !Path::new(&format!("/proc/{learner_pid}")).exists() && pids_with(actor_id).is_empty()
+    });
+    let log = std::fs::read_to_string(run.join("train.log")).expect("log");
+    assert!(
+        log.contains("has exited: finishing the current update"),
+        "{log}"
+    );
+    let mut second = Proc::spawn(&binaries().0, &args, &dir.join("study-2.log"), "study-2");
+    let status = second.wait_exit(Duration::from_secs(600));
+    assert!(status.success(), "the resumed study finishes");
+    assert!(run.join("final_eval.csv").is_file());
+    let log = std::fs::read_to_string(run.join("train.log")).expect("log");
+    assert!(log.contains("resumed from"), "{log}");
+    let actor_log = std::fs::read_to_string(run.join("actor-1.log")).expect("actor log");
+    assert!(
+        actor_log.contains("connected to the learner"),
+        "{actor_log}"
+    );
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).expect("metrics");
+    let frames: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().expect("frames").parse().expect("int"))
+        .collect();
+    assert!(frames.windows(2).all(|w| w[0] < w[1]), "{frames:?}");
+    assert!(frames.last().is_some_and(|&f| f >= 10_000), "{frames:?}");
+    assert!(pids_with(actor_id).is_empty(), "the actor outlived its run");
+    let page = dir.join("results.md");
+    let mut report = Proc::spawn(
+        &binaries().0,
+        &[
+            "report".to_owned(),
+            spec.display().to_string(),
+            "--page".to_owned(),
+            page.display().to_string(),
+        ],
+        &dir.join("report.log"),
+        "report",
+    );
+    assert!(report.wait_exit(Duration::from_secs(60)).success());
+    let md = std::fs::read_to_string(&page).expect("page");
+    assert!(
+        md.lines()
+            .any(|l| l.starts_with("| rl2-grpc-1actor | 1 (1) |")),
+        "no finished distributed row in\n{md}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A tiny study of 2 runs: interrupted with SIGTERM once both have a
 /// checkpoint, started again (they resume, finish, and their CSVs hold one
 /// row per update), started a third time (nothing left to run), reported.
