@@ -825,6 +825,24 @@ fn a_study_leaves_a_run_another_process_took_meanwhile() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Runs `learner report SPEC --page DIR/results.md`; returns the page.
+fn report_page(dir: &Path, spec: &Path) -> String {
+    let page = dir.join("results.md");
+    let mut report = Proc::spawn(
+        &binaries().0,
+        &[
+            "report".to_owned(),
+            spec.display().to_string(),
+            "--page".to_owned(),
+            page.display().to_string(),
+        ],
+        &dir.join("report.log"),
+        "report",
+    );
+    assert!(report.wait_exit(Duration::from_secs(60)).success());
+    std::fs::read_to_string(&page).expect("page")
+}
+
 /// Pids of the live processes whose command line holds `needle`.
 fn pids_with(needle: &str) -> Vec<u32> {
     let Ok(entries) = std::fs::read_dir("/proc") else {
@@ -898,22 +916,16 @@ fn a_study_trains_a_run_through_a_learner_and_an_actor() {
         .map(|l| l.split(',').next().expect("frames").parse().expect("int"))
         .collect();
     assert!(frames.windows(2).all(|w| w[0] < w[1]), "{frames:?}");
+    let updates: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(1).expect("updates").parse().expect("int"))
+        .collect();
+    let want: Vec<u64> = (1..=updates.len() as u64).collect();
+    assert_eq!(updates, want, "one row per update across the resume");
     assert!(frames.last().is_some_and(|&f| f >= 10_000), "{frames:?}");
     assert!(pids_with(actor_id).is_empty(), "the actor outlived its run");
-    let page = dir.join("results.md");
-    let mut report = Proc::spawn(
-        &binaries().0,
-        &[
-            "report".to_owned(),
-            spec.display().to_string(),
-            "--page".to_owned(),
-            page.display().to_string(),
-        ],
-        &dir.join("report.log"),
-        "report",
-    );
-    assert!(report.wait_exit(Duration::from_secs(60)).success());
-    let md = std::fs::read_to_string(&page).expect("page");
+    let md = report_page(&dir, &spec);
     assert!(
         md.lines()
             .any(|l| l.starts_with("| rl2-grpc-1actor | 1 (1) |")),
@@ -1003,20 +1015,7 @@ fn a_study_survives_interruption_resumes_and_reports() {
     );
     third.wait_line("study \"tiny\": 2 runs (2 done)", Duration::from_secs(30));
     assert!(third.wait_exit(Duration::from_secs(30)).success());
-    let page = dir.join("results.md");
-    let mut report = Proc::spawn(
-        &binaries().0,
-        &[
-            "report".to_owned(),
-            spec.display().to_string(),
-            "--page".to_owned(),
-            page.display().to_string(),
-        ],
-        &dir.join("report.log"),
-        "report",
-    );
-    assert!(report.wait_exit(Duration::from_secs(60)).success());
-    let md = std::fs::read_to_string(&page).expect("page");
+    let md = report_page(&dir, &spec);
     let row = md
         .lines()
         .find(|l| l.starts_with("| rl2 | 2 (2) |"))
