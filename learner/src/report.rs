@@ -370,6 +370,11 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             );
         }
         md.push('\n');
+        for runs in variants.values() {
+            if let Some(text) = agreement(runs, variants) {
+                let _ = writeln!(md, "{text}\n");
+            }
+        }
     }
     if let Some(dir) = page.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -381,6 +386,102 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
         fig_dir.display()
     );
     Ok(())
+}
+
+/// For a distributed method (`VARIANT-grpc-…`) with a finished run: how its
+/// final greedy episode-4 return and success and its frames to success 0.5
+/// and 0.9 compare with the range of the same variant's finished
+/// in-process seeds (at least two). The test of the distributed
+/// path: its curve must agree with the in-process ones within their spread.
+fn agreement(runs: &[RunData], variants: &BTreeMap<String, Vec<RunData>>) -> Option<String> {
+    let first = runs.first()?;
+    if first.run.actors == 0 {
+        return None;
+    }
+    let base: Vec<&RunData> = variants
+        .get(&first.run.variant)?
+        .iter()
+        .filter(|r| r.final_eval.is_some())
+        .collect();
+    if base.len() < 2 {
+        return None;
+    }
+    fn ep4(v: &[f64]) -> f64 {
+        v.last().copied().unwrap_or(f64::NAN)
+    }
+    type Measure = fn(&RunData) -> Option<f64>;
+    let measures: [(&str, Measure, bool); 4] = [
+        (
+            "final greedy ep-4 return",
+            |r| r.final_eval.as_ref().map(|f| ep4(&f.0.returns)),
+            false,
+        ),
+        (
+            "ep-4 success",
+            |r| r.final_eval.as_ref().map(|f| ep4(&f.0.success)),
+            false,
+        ),
+        (
+            "frames to success 0.5",
+            |r| frames_to(&r.curve, 0.5).map(|f| f as f64),
+            true,
+        ),
+        (
+            "frames to 0.9",
+            |r| frames_to(&r.curve, 0.9).map(|f| f as f64),
+            true,
+        ),
+    ];
+    let show = |x: f64, frames: bool| {
+        if frames {
+            format!("{:.2}M", x / 1e6)
+        } else {
+            format!("{x:.3}")
+        }
+    };
+    let mut parts = Vec::new();
+    let mut inside = 0;
+    let mut compared = 0;
+    for run in runs.iter().filter(|r| r.final_eval.is_some()) {
+        for (name, measure, frames) in measures {
+            let seeds: Vec<f64> = base.iter().filter_map(|r| measure(r)).collect();
+            let Some(x) = measure(run) else {
+                parts.push(format!("{name} not reached"));
+                continue;
+            };
+            if seeds.len() < 2 {
+                parts.push(format!("{name} {}", show(x, frames)));
+                continue;
+            }
+            let lo = seeds.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = seeds.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let within = (lo..=hi).contains(&x);
+            compared += 1;
+            inside += usize::from(within);
+            parts.push(format!(
+                "{name} {} ({}–{}: {})",
+                show(x, frames),
+                show(lo, frames),
+                show(hi, frames),
+                if within { "inside" } else { "outside" }
+            ));
+        }
+        if !parts.is_empty() {
+            parts
+                .last_mut()?
+                .push_str(&format!(" [seed {}]", run.run.seed));
+        }
+    }
+    if parts.is_empty() {
+        return None;
+    }
+    Some(format!(
+        "**{} against {}'s {} in-process seeds** (their range): {}; inside on {inside} of {compared}.",
+        first.run.method(),
+        first.run.variant,
+        base.len(),
+        parts.join(", ")
+    ))
 }
 
 fn fmt_ci((m, h): (f64, f64)) -> String {
@@ -456,6 +557,68 @@ mod tests {
             returns: vec![0.0, 0.0, 0.0, r4],
             success: vec![0.0, 0.0, 0.0, s4],
             lengths: vec![1.0; 4],
+        }
+    }
+
+    fn data(actors: usize, seed: i64, r4: f64, s4: f64, curve: Vec<EvalRow>) -> RunData {
+        RunData {
+            run: StudyRun {
+                task: "MiniGrid-Empty-5x5-v0".into(),
+                variant: "bimrl".into(),
+                seed,
+                frames: 1000,
+                actors,
+            },
+            curve,
+            final_eval: Some((row(1000, r4, s4), row(1000, r4, s4))),
+            frames: 1000,
+            wall_s: 1.0,
+        }
+    }
+
+    #[test]
+    fn a_distributed_run_is_placed_in_the_in_process_seeds_range() {
+        const M: u64 = 1_000_000;
+        let seeds = vec![
+            data(
+                0,
+                1,
+                0.70,
+                0.96,
+                vec![row(M, 0.3, 0.6), row(2 * M, 0.7, 0.95)],
+            ),
+            data(
+                0,
+                2,
+                0.76,
+                1.00,
+                vec![row(3 * M, 0.4, 0.5), row(4 * M, 0.7, 0.9)],
+            ),
+        ];
+        let grpc = vec![data(
+            1,
+            1,
+            0.74,
+            0.90,
+            vec![row(2 * M, 0.5, 0.7), row(5 * M, 0.7, 0.9)],
+        )];
+        let mut variants = BTreeMap::new();
+        variants.insert("bimrl".to_owned(), seeds);
+        variants.insert("bimrl-grpc-1actor".to_owned(), grpc);
+        assert_eq!(agreement(&variants["bimrl"], &variants), None, "in-process");
+        let text = agreement(&variants["bimrl-grpc-1actor"], &variants).expect("text");
+        assert!(
+            text.starts_with("**bimrl-grpc-1actor against bimrl's 2 in-process seeds**"),
+            "{text}"
+        );
+        for part in [
+            "final greedy ep-4 return 0.740 (0.700–0.760: inside)",
+            "ep-4 success 0.900 (0.960–1.000: outside)",
+            "frames to success 0.5 2.00M (1.00M–3.00M: inside)",
+            "frames to 0.9 5.00M (2.00M–4.00M: outside) [seed 1]",
+            "inside on 2 of 4",
+        ] {
+            assert!(text.contains(part), "{part:?} in {text}");
         }
     }
 
