@@ -843,6 +843,15 @@ fn report_page(dir: &Path, spec: &Path) -> String {
     std::fs::read_to_string(&page).expect("page")
 }
 
+/// Column `col` of a run's `metrics.csv` (0 = frames, 1 = updates).
+fn metrics_column(run: &Path, col: usize) -> Vec<u64> {
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).expect("metrics");
+    csv.lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(col).expect("column").parse().expect("int"))
+        .collect()
+}
+
 /// Pids of the live processes whose command line holds `needle`.
 fn pids_with(needle: &str) -> Vec<u32> {
     let Ok(entries) = std::fs::read_dir("/proc") else {
@@ -909,18 +918,9 @@ fn a_study_trains_a_run_through_a_learner_and_an_actor() {
         actor_log.contains("connected to the learner"),
         "{actor_log}"
     );
-    let csv = std::fs::read_to_string(run.join("metrics.csv")).expect("metrics");
-    let frames: Vec<u64> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').next().expect("frames").parse().expect("int"))
-        .collect();
+    let frames = metrics_column(&run, 0);
     assert!(frames.windows(2).all(|w| w[0] < w[1]), "{frames:?}");
-    let updates: Vec<u64> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(1).expect("updates").parse().expect("int"))
-        .collect();
+    let updates = metrics_column(&run, 1);
     let want: Vec<u64> = (1..=updates.len() as u64).collect();
     assert_eq!(updates, want, "one row per update across the resume");
     assert!(frames.last().is_some_and(|&f| f >= 10_000), "{frames:?}");
@@ -996,12 +996,7 @@ fn a_study_survives_interruption_resumes_and_reports() {
             log.contains("resumed from"),
             "seed {s} did not resume:\n{log}"
         );
-        let csv = std::fs::read_to_string(d.join("metrics.csv")).expect("metrics");
-        let updates: Vec<u64> = csv
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').nth(1).expect("updates").parse().expect("int"))
-            .collect();
+        let updates = metrics_column(&d, 1);
         let want: Vec<u64> = (1..=updates.len() as u64).collect();
         assert_eq!(updates, want, "seed {s}: one row per update");
         let cfg = std::fs::read_to_string(d.join("config.toml")).expect("config");
