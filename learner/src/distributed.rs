@@ -145,6 +145,10 @@ async fn stopped(mut stop: watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
+/// Where a serving learner writes its gRPC address (`RUN_DIR/learner.addr`),
+/// so that whoever started it with `--port 0` can point actors at it.
+pub const ADDR_FILE: &str = "learner.addr";
+
 /// The learner's bound sockets. The gRPC service's address is printed as
 /// `listening on ADDR` and written to `RUN_DIR/learner.addr` once it serves,
 /// the metrics endpoint's as `metrics on ADDR` and `RUN_DIR/metrics.addr`.
@@ -290,7 +294,7 @@ pub fn run_distributed(
     let served = runtime.block_on(async move {
         let listener = TcpListener::from_std(listeners.grpc).context("serving the gRPC socket")?;
         let addr = listener.local_addr().context("bound address")?;
-        write_atomic(&run_dir.join("learner.addr"), &format!("{addr}\n"))?;
+        write_atomic(&run_dir.join(ADDR_FILE), &format!("{addr}\n"))?;
         common::outln!("listening on {addr}");
         tracing::info!(%addr, "learner service listening");
         if let Some(listener) = listeners.metrics {

@@ -19,6 +19,7 @@ use tokio::process::{Child, Command};
 
 use super::{StudyRun, StudySpec, LOCK_FILE};
 use crate::config::TrainConfig;
+use crate::distributed::ADDR_FILE;
 
 /// An actor that exits this many times in one study session fails its run
 /// (a wrong binary or a refused connection, not churn).
@@ -37,6 +38,9 @@ pub struct Binaries {
 pub(super) struct RunProcs {
     trainer: Child,
     actors: Vec<ActorProc>,
+    /// A distributed run's actors' arguments until its learner has
+    /// published its address (then `--learner-addr` joins them).
+    waiting: Option<Vec<Vec<String>>>,
     actor_bin: PathBuf,
     dir: PathBuf,
     /// Why the run failed although its trainer may still be exiting.
@@ -78,14 +82,17 @@ pub(super) fn spawn(
             .context("resolving the run's config")?
             .sampler
             .num_envs;
-        let port = free_port()?;
-        cmd.arg("--port")
-            .arg(port.to_string())
-            .arg("--exit-with-parent");
+        // Port 0: the learner binds a free port itself and publishes it in
+        // its run dir; the actors start once it does (`poll`).
+        match std::fs::remove_file(dir.join(ADDR_FILE)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(e).with_context(|| format!("removing the old {ADDR_FILE}"));
+            }
+            _ => {}
+        }
+        cmd.arg("--port").arg("0").arg("--exit-with-parent");
         for k in 1..=run.actors {
             actor_args.push(vec![
-                "--learner-addr".to_owned(),
-                format!("http://127.0.0.1:{port}"),
                 "--num-envs".to_owned(),
                 num_envs.to_string(),
                 "--threads".to_owned(),
@@ -115,24 +122,14 @@ pub(super) fn spawn(
     if let Some(pid) = trainer.id() {
         std::fs::write(dir.join(LOCK_FILE), format!("{pid}\n")).context("writing the lock")?;
     }
-    let mut procs = RunProcs {
+    Ok(RunProcs {
         trainer,
         actors: Vec::new(),
+        waiting: (!actor_args.is_empty()).then_some(actor_args),
         actor_bin: bins.actor.clone(),
         dir,
         failure: None,
-    };
-    for (k, args) in actor_args.into_iter().enumerate() {
-        let log = procs.dir.join(format!("actor-{}.log", k + 1));
-        let child = procs.start_actor(&args, &log)?;
-        procs.actors.push(ActorProc {
-            child,
-            args,
-            log,
-            exits: 0,
-        });
-    }
-    Ok(procs)
+    })
 }
 
 impl RunProcs {
@@ -145,12 +142,27 @@ impl RunProcs {
     }
 
     /// The trainer's exit status once it has exited (its actors are then
-    /// stopped), with the failure that made the study stop it, if any. An
-    /// actor that exited meanwhile is started again.
+    /// stopped), with the failure that made the study stop it, if any. The
+    /// actors start once the learner serves; one that exited meanwhile is
+    /// started again.
     pub(super) async fn poll(&mut self) -> Result<Option<(ExitStatus, Option<String>)>> {
         if let Some(status) = self.trainer.try_wait().context("watching a run")? {
             self.kill_actors().await;
             return Ok(Some((status, self.failure.take())));
+        }
+        if let Some(port) = self.waiting.as_ref().and_then(|_| served_port(&self.dir)) {
+            let addr = format!("http://127.0.0.1:{port}");
+            for (k, mut args) in self.waiting.take().into_iter().flatten().enumerate() {
+                args.splice(0..0, ["--learner-addr".to_owned(), addr.clone()]);
+                let log = self.dir.join(format!("actor-{}.log", k + 1));
+                let child = self.start_actor(&args, &log)?;
+                self.actors.push(ActorProc {
+                    child,
+                    args,
+                    log,
+                    exits: 0,
+                });
+            }
         }
         for i in 0..self.actors.len() {
             let Some(status) = self.actors[i]
@@ -236,15 +248,18 @@ fn redirect(cmd: &mut Command, log: &Path) -> Result<()> {
     Ok(())
 }
 
-/// A local TCP port free at the time of asking (the learner binds it a
-/// moment later; a lost race fails the run with the learner's bind error).
-fn free_port() -> Result<u16> {
-    let socket = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
-    Ok(socket.local_addr().context("reading the free port")?.port())
+/// The port in the learner's published address, once it serves.
+fn served_port(dir: &Path) -> Option<u16> {
+    let text = std::fs::read_to_string(dir.join(ADDR_FILE)).ok()?;
+    text.trim()
+        .parse::<std::net::SocketAddr>()
+        .ok()
+        .map(|a| a.port())
 }
 
-/// The actor's seed-stream slot (`actor --seed`, 0..2^24): distinct per
-/// (run seed, actor), so a rerun replays the same training tasks.
+/// The actor's seed-stream slot (`actor --seed`, 0..2^24), fixed by (run
+/// seed, actor) so a rerun replays the same training tasks; distinct for
+/// seeds below 2^18 with up to 63 actors each.
 fn seed_slot(seed: i64, actor: usize) -> u64 {
     const SLOTS: i64 = 1 << 24;
     (seed.wrapping_mul(64).wrapping_add(actor as i64)).rem_euclid(SLOTS) as u64
