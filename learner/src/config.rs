@@ -142,6 +142,17 @@ pub struct ElboConfig {
     pub buffer_tasks: usize,
     /// Buffer tasks added to each minibatch's ELBO (0 = the minibatch only).
     pub buffer_tasks_per_minibatch: usize,
+    /// Decode pairs differentiated at a time (a memory bound: the loss and
+    /// its gradients do not depend on it beyond float rounding). Absent in
+    /// configs written before it existed, which get the default.
+    #[serde(default = "default_chunk_pairs")]
+    pub chunk_pairs: usize,
+}
+
+/// 8,192 pairs: the decoders' activations of a chunk stay near 100 MB,
+/// while a minibatch of ~40 tasks (23k pairs) takes three chunks.
+fn default_chunk_pairs() -> usize {
+    8192
 }
 
 /// Level-2 n-step value prediction.
@@ -412,6 +423,9 @@ impl TrainConfig {
                 return Err(bad(field, v, "must be positive"));
             }
         }
+        if self.elbo.chunk_pairs == 0 {
+            return Err(bad("elbo.chunk_pairs", 0, "must be at least 1"));
+        }
         if self.value_prediction.k == 0 {
             return Err(bad("value_prediction.k", 0, "must be at least 1"));
         }
@@ -638,6 +652,18 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("ppo.gamma"), "{err}");
+        let err = TrainConfig::resolve("bimrl", Some("[elbo]\nchunk_pairs = 0"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("elbo.chunk_pairs"), "{err}");
+        // A checkpoint's config.toml written before the field existed loads.
+        let old = TrainConfig::for_variant("bimrl")
+            .expect("bimrl")
+            .to_toml()
+            .replace("chunk_pairs = 8192\n", "");
+        assert!(!old.contains("chunk_pairs"));
+        let parsed: TrainConfig = toml::from_str(&old).expect("an older config");
+        assert_eq!(parsed.elbo.chunk_pairs, 8192);
         let err = TrainConfig::resolve("bimrl", Some("[ppo]\nbogus = 1"))
             .unwrap_err()
             .to_string();

@@ -663,6 +663,10 @@ impl Learner {
         let (old_values, vp_targets) = (pad(values0), pad(vp_targets));
         self.lap("minibatch assembly");
 
+        // Before any term: the ELBO's reconstruction takes its gradients as
+        // it is computed (in chunks, to bound its memory).
+        self.opt.zero_grad();
+        self.opt_heads.zero_grad();
         let out = self.forward(&batch.inputs, b);
         self.lap(RECOMPUTE_LAPS[epoch.min(RECOMPUTE_LAPS.len() - 1)]);
         let mb = Minibatch {
@@ -695,7 +699,7 @@ impl Learner {
         sum.add("policy", Some(&ppo.policy), 1.0);
         sum.add("value", Some(&ppo.value), p.value_coef);
         sum.add("entropy", Some(&ppo.entropy), -p.entropy_coef);
-        sum.add("elbo", elbo.as_ref(), self.cfg.elbo.coef);
+        sum.add("elbo", elbo.as_ref().map(|e| &e.value), self.cfg.elbo.coef);
         sum.add(
             "value_prediction",
             value_prediction.as_ref(),
@@ -721,9 +725,7 @@ impl Learner {
                 stats.insert(share_key(name), v.abs() / abs_sum);
             }
         }
-        self.opt.zero_grad();
-        self.opt_heads.zero_grad();
-        self.lap("loss read-out, zero_grad");
+        self.lap("loss read-out");
         if !total.is_finite() {
             let bad: Vec<&str> = values
                 .iter()
@@ -731,10 +733,15 @@ impl Learner {
                 .map(|(n, _)| *n)
                 .collect();
             tracing::warn!(terms = ?bad, update = self.updates, "non-finite loss: optimiser step skipped");
+            self.opt.zero_grad();
+            self.opt_heads.zero_grad();
             self.skip_step("loss");
             return stats;
         }
-        loss.backward();
+        match elbo.and_then(|e| e.encoder_grad) {
+            Some(encoder_grad) => (loss + encoder_grad).backward(),
+            None => loss.backward(),
+        }
         self.lap("backward");
         if std::mem::take(&mut self.poison_next_grad) {
             self.opt.poison_first_grad();
@@ -1159,6 +1166,92 @@ mod tests {
         }
     }
 
+    /// A second learner with `learner`'s weights (agent, heads, RND).
+    fn twin(learner: &Learner, cfg: TrainConfig) -> Learner {
+        let mut twin = Learner::new(cfg, Device::Cpu).expect("learner");
+        tch::no_grad(|| {
+            twin.agent.vs.copy(&learner.agent.vs).expect("same agent");
+            twin.decoders_vs
+                .copy(&learner.decoders_vs)
+                .expect("same heads");
+            if let (Some(a), Some(b)) = (&mut twin.rnd, &learner.rnd) {
+                a.predictor_vs.copy(&b.predictor_vs).expect("same rnd");
+                a.target_vs.copy(&b.target_vs).expect("same rnd");
+            }
+        });
+        twin
+    }
+
+    /// One update of `a` and of `b` (same weights) on `tasks` changes every
+    /// weight of the agent and the heads alike and reports the same losses,
+    /// within `tol` relative (of each tensor's change, with a floor of `tol`
+    /// of the largest change). Returns both updates' statistics.
+    fn assert_same_update(
+        what: &str,
+        a: &mut Learner,
+        b: &mut Learner,
+        tasks: &[TaskTrajectory],
+        tol: f64,
+    ) -> (UpdateStats, UpdateStats) {
+        let vars = |l: &Learner| -> BTreeMap<String, Tensor> {
+            let mut all: BTreeMap<String, Tensor> = l.agent.vs.variables().into_iter().collect();
+            all.extend(
+                l.decoders_vs
+                    .variables()
+                    .into_iter()
+                    .map(|(n, t)| (format!("heads.{n}"), t)),
+            );
+            all
+        };
+        let before: BTreeMap<String, Tensor> = vars(a)
+            .into_iter()
+            .map(|(n, t)| (n, t.detach().copy()))
+            .collect();
+        let (sa, sb) = (a.update(tasks), b.update(tasks));
+        for key in [
+            "losses/total",
+            "losses/policy",
+            "losses/value",
+            "losses/entropy",
+            "losses/elbo_state",
+            "losses/elbo_kl",
+            "losses/elbo_action",
+            "losses/value_prediction",
+            "losses/memory_retrieval",
+            "reward/bonus_mean",
+            "belief/kl_ep4",
+            "clipfrac_lag/0",
+        ] {
+            let (x, y) = (sa.get(key), sb.get(key));
+            assert_eq!(x.is_some(), y.is_some(), "{what}: {key}");
+            if let (Some(x), Some(y)) = (x, y) {
+                assert!(
+                    (x - y).abs() <= tol * y.abs().max(1e-3),
+                    "{what}: {key} {x} vs {y}"
+                );
+            }
+        }
+        let after_b = vars(b);
+        let changes: Vec<(String, f64, f64)> = vars(a)
+            .into_iter()
+            .map(|(name, t)| {
+                let d_a = &t - &before[&name];
+                let d_b = &after_b[&name] - &before[&name];
+                let diff = (&d_a - &d_b).norm().double_value(&[]);
+                (name, diff, d_b.norm().double_value(&[]))
+            })
+            .collect();
+        let largest = changes.iter().map(|c| c.2).fold(0.0, f64::max);
+        assert!(largest > 0.0, "{what}: nothing moved");
+        for (name, diff, norm) in &changes {
+            assert!(
+                *diff <= tol * norm + tol * largest,
+                "{what}: {name} changed by {diff} more (of {norm})"
+            );
+        }
+        (sa, sb)
+    }
+
     /// One update on tasks packed into lanes changes every weight as the
     /// same update with one task per lane does, and reports the same losses:
     /// packing only moves cells (float sums in another order).
@@ -1166,74 +1259,26 @@ mod tests {
     fn a_packed_update_equals_the_update_with_a_lane_per_task() {
         for variant in ["bimrl", "varibad-bebold"] {
             let mut packed = Learner::new(n4s5(variant), Device::Cpu).expect("learner");
-            let mut padded = Learner::new(n4s5(variant), Device::Cpu).expect("learner");
+            let mut padded = twin(&packed, n4s5(variant));
             padded.pack_tasks = false;
-            tch::no_grad(|| {
-                padded.agent.vs.copy(&packed.agent.vs).expect("same agent");
-                padded
-                    .decoders_vs
-                    .copy(&packed.decoders_vs)
-                    .expect("same heads");
-                if let (Some(a), Some(b)) = (&mut padded.rnd, &packed.rnd) {
-                    a.predictor_vs.copy(&b.predictor_vs).expect("same rnd");
-                    a.target_vs.copy(&b.target_vs).expect("same rnd");
-                }
-            });
             let tasks = uneven_timeouts(&packed);
-            let before: BTreeMap<String, Tensor> = packed
-                .agent
-                .vs
-                .variables()
-                .into_iter()
-                .map(|(n, t)| (n, t.detach().copy()))
-                .collect();
-            let (a, b) = (packed.update(&tasks), padded.update(&tasks));
+            let (a, b) = assert_same_update(variant, &mut packed, &mut padded, &tasks, 1e-4);
             assert!(a["batch/fill"] > 0.7 && b["batch/fill"] < 0.65, "{a:?}");
-            for key in [
-                "losses/total",
-                "losses/policy",
-                "losses/value",
-                "losses/entropy",
-                "losses/elbo_state",
-                "losses/elbo_kl",
-                "losses/elbo_action",
-                "losses/value_prediction",
-                "losses/memory_retrieval",
-                "reward/bonus_mean",
-                "belief/kl_ep4",
-                "clipfrac_lag/0",
-            ] {
-                let (x, y) = (a.get(key), b.get(key));
-                assert_eq!(x.is_some(), y.is_some(), "{variant}: {key}");
-                if let (Some(x), Some(y)) = (x, y) {
-                    assert!(
-                        (x - y).abs() <= 1e-4 * y.abs().max(1e-3),
-                        "{variant}: {key} packed {x} vs {y}"
-                    );
-                }
-            }
-            let after_b: BTreeMap<String, Tensor> =
-                padded.agent.vs.variables().into_iter().collect();
-            let changes: Vec<(String, f64, f64)> = packed
-                .agent
-                .vs
-                .variables()
-                .into_iter()
-                .map(|(name, t)| {
-                    let d_a = &t - &before[&name];
-                    let d_b = &after_b[&name] - &before[&name];
-                    let diff = (&d_a - &d_b).norm().double_value(&[]);
-                    (name, diff, d_b.norm().double_value(&[]))
-                })
-                .collect();
-            let largest = changes.iter().map(|c| c.2).fold(0.0, f64::max);
-            assert!(largest > 0.0, "{variant}: nothing moved");
-            for (name, diff, norm) in &changes {
-                assert!(
-                    *diff <= 1e-4 * norm + 1e-4 * largest,
-                    "{variant}: {name} changed by {diff} more (of {norm})"
-                );
-            }
+        }
+    }
+
+    /// The ELBO's reconstruction differentiated a few pairs at a time (here
+    /// 7 of a minibatch's ~48, so the last chunk is short) gives the update
+    /// that one chunk gives: chunks bound memory, not the loss.
+    #[test]
+    fn an_update_with_the_elbo_in_chunks_equals_the_update_in_one() {
+        for variant in ["bimrl", "varibad"] {
+            let mut whole = Learner::new(n4s5(variant), Device::Cpu).expect("learner");
+            let mut cfg = n4s5(variant);
+            cfg.elbo.chunk_pairs = 7;
+            let mut chunked = twin(&whole, cfg);
+            let tasks = uneven_timeouts(&whole);
+            assert_same_update(variant, &mut chunked, &mut whole, &tasks, 1e-5);
         }
     }
 

@@ -135,12 +135,76 @@ fn horizon_weights(horizons: i64, discount: f64, like: &Tensor) -> Tensor {
     Tensor::from_slice(&w).to_device(like.device()).unsqueeze(0)
 }
 
-/// Reconstruction terms over the sampled pairs (the caller adds the KL).
-pub fn reconstruction(
+impl DecodePairs {
+    /// Pairs `start .. start + len`.
+    fn narrow(&self, start: i64, len: i64) -> DecodePairs {
+        DecodePairs {
+            latent_rows: self.latent_rows.narrow(0, start, len),
+            rows: self.rows.narrow(0, start, len),
+            valid: self.valid.narrow(0, start, len),
+        }
+    }
+}
+
+/// The reconstruction terms over the sampled pairs (the caller adds the
+/// KL), with their gradient already taken, `chunk` pairs at a time: each chunk's graph is built,
+/// differentiated and freed before the next, so the decoders' activations
+/// are bounded by the chunk instead of growing with the tasks of a minibatch
+/// (24 × 24 pairs per task; at ~170 tasks per update they were most of the
+/// learner's peak memory). The decoders' gradients accumulate in place; the
+/// latent's comes back as `latent_grad`, for the caller to pass on to the
+/// encoder (`(latent · grad).sum()` in its own backward). `scale` weighs the
+/// state, reward and action terms in that gradient. The returned terms hold
+/// values only; a minibatch's loss and gradients equal the unchunked ones
+/// up to the order of float sums.
+pub fn reconstruction_backward(
     dec: &Decoders,
     data: &ElboData,
     pairs: &DecodePairs,
     discount: f64,
+    scale: [f64; 3],
+    chunk: usize,
+) -> (ElboTerms, Option<Tensor>) {
+    let p = pairs.rows.size()[0];
+    let leaf = data.latent.detach().set_requires_grad(true);
+    let chunk_data = ElboData {
+        latent: &leaf,
+        ..*data
+    };
+    let zero = || Tensor::zeros([], (Kind::Float, data.latent.device()));
+    let mut sums = ElboTerms {
+        state: zero(),
+        reward: zero(),
+        action: zero(),
+    };
+    let step = chunk.max(1) as i64;
+    let mut start = 0;
+    while start < p {
+        let len = step.min(p - start);
+        let part = reconstruction_over(dec, &chunk_data, &pairs.narrow(start, len), discount, p);
+        let loss = &part.state * scale[0] + &part.reward * scale[1] + &part.action * scale[2];
+        if loss.requires_grad() {
+            loss.backward();
+        }
+        tch::no_grad(|| {
+            sums.state += part.state.detach();
+            sums.reward += part.reward.detach();
+            sums.action += part.action.detach();
+        });
+        start += len;
+    }
+    let grad = leaf.grad();
+    (sums, grad.defined().then_some(grad))
+}
+
+/// The terms over `pairs` as sums divided by `denominator` pairs (all of
+/// the minibatch's, when `pairs` is one chunk of them).
+fn reconstruction_over(
+    dec: &Decoders,
+    data: &ElboData,
+    pairs: &DecodePairs,
+    discount: f64,
+    denominator: i64,
 ) -> ElboTerms {
     let p = pairs.rows.size()[0];
     let h = pairs.rows.size()[1];
@@ -158,7 +222,7 @@ pub fn reconstruction(
     };
     if let Some(pred) = dec.predict_states(&m, &s_j, &actions) {
         let err = (pred - &next).square().mean_dim(2, false, Kind::Float); // [P, H]
-        terms.state = (err * &weights).sum(Kind::Float) / p as f64;
+        terms.state = (err * &weights).sum(Kind::Float) / denominator as f64;
     }
     if let Some(logits) = dec.predict_rewards(&m, &next, &actions) {
         let success = gather(data.rewards)
@@ -171,7 +235,7 @@ pub fn reconstruction(
             None,
             Reduction::None,
         );
-        terms.reward = (bce * &weights).sum(Kind::Float) / p as f64;
+        terms.reward = (bce * &weights).sum(Kind::Float) / denominator as f64;
     }
     let states = Tensor::cat(&[s_j.unsqueeze(1), next.shallow_clone()], 1); // [P, 1 + H, 148]
     if let Some(logits) = dec.predict_actions(&m, &states) {
@@ -179,7 +243,7 @@ pub fn reconstruction(
             .log_softmax(-1, Kind::Float)
             .gather(2, &actions.unsqueeze(2), false)
             .squeeze_dim(2);
-        terms.action = (nll * &weights).sum(Kind::Float) / p as f64;
+        terms.action = (nll * &weights).sum(Kind::Float) / denominator as f64;
     }
     terms
 }

@@ -18,7 +18,7 @@ use super::{
     decoder_latent, episode_ids, hyper_state, Learner, CLIPFRAC_BY_LAG, LAG_CLIPPED, LAG_STEPS,
 };
 use crate::batch::{tensor_to_per_task, TaskBatch};
-use crate::losses::elbo::{kl_term, reconstruction, sample_pairs, ElboData, PairSpec};
+use crate::losses::elbo::{kl_term, reconstruction_backward, sample_pairs, ElboData, PairSpec};
 use crate::losses::masked_mean;
 use crate::losses::ppo::{normalize, policy_loss, value_loss};
 use crate::losses::regularizers::{hebbian_l2, retrieval_loss};
@@ -67,6 +67,17 @@ pub(super) struct PpoTerms {
 pub(super) struct MemoryTerms {
     pub retrieval: Option<Tensor>,
     pub hebb_l2: Option<Tensor>,
+}
+
+/// The ELBO of a minibatch whose reconstruction gradients are already
+/// taken (`Learner::elbo_terms`).
+pub(super) struct ElboLoss {
+    /// The ELBO's value; only its KL term still carries a graph.
+    pub value: Tensor,
+    /// `(latent · ∂reconstruction/∂latent).sum()`, weighted as in the loss:
+    /// differentiated with the rest of the loss it passes the
+    /// reconstruction's gradient on to the encoder. Its value means nothing.
+    pub encoder_grad: Option<Tensor>,
 }
 
 /// The weighted terms of the total, named, so a term that swamps the others
@@ -160,8 +171,11 @@ impl Learner {
     /// The negative ELBO over every task of the minibatch (current and
     /// buffer): n-step reconstruction of states, rewards and actions from
     /// sampled (latent time, decode time) pairs, plus the KL term, each with
-    /// its weight inside the ELBO.
-    pub(super) fn elbo_terms(&mut self, mb: &Minibatch, stats: &mut TermStats) -> Option<Tensor> {
+    /// its weight inside the ELBO. The reconstruction is differentiated here,
+    /// in chunks of `elbo.chunk_pairs` pairs (`reconstruction_backward`), so
+    /// the gradients must be zeroed before this runs; the caller adds
+    /// `ElboLoss::encoder_grad` to the loss it differentiates.
+    pub(super) fn elbo_terms(&mut self, mb: &Minibatch, stats: &mut TermStats) -> Option<ElboLoss> {
         let dec = self.decoders.as_ref()?;
         let e = &self.cfg.elbo;
         if e.coef <= 0.0 {
@@ -188,7 +202,9 @@ impl Learner {
             actions: &mb.batch.actions.reshape([rows]),
             rewards: &mb.batch.rewards.reshape([rows]),
         };
-        let rec = reconstruction(dec, &data, &pairs, e.horizon_discount);
+        let scale = [e.state_coef, e.reward_coef, e.action_coef].map(|c| c * e.coef);
+        let (rec, latent_grad) =
+            reconstruction_backward(dec, &data, &pairs, e.horizon_discount, scale, e.chunk_pairs);
         let kl = kl_term(
             mu,
             lv,
@@ -204,7 +220,10 @@ impl Learner {
         stats.insert("losses/elbo_reward", rec.reward.double_value(&[]));
         stats.insert("losses/elbo_action", rec.action.double_value(&[]));
         stats.insert("losses/elbo_kl", kl.double_value(&[]));
-        Some(elbo)
+        Some(ElboLoss {
+            value: elbo,
+            encoder_grad: latent_grad.map(|g| (&m * g).sum(Kind::Float)),
+        })
     }
 
     /// Level 2's value prediction on the current tasks: its decoder predicts
