@@ -57,7 +57,8 @@ pub struct DistributedOptions {
     pub auth_token: Option<String>,
     /// TLS identity of the service (`None` = plaintext).
     pub tls: Option<TlsIdentity>,
-    /// Versions a trajectory may lag behind the learner (at arrival).
+    /// Versions a trajectory may lag behind the learner, at arrival and
+    /// again when the trainer takes it off the queue.
     pub max_policy_lag: u64,
     /// Resume from the newest checkpoint of the run dir (fresh if none).
     pub resume: bool,
@@ -423,8 +424,20 @@ impl Trainer {
 
     /// Fills the empty `tasks` from the queue until `budget` is met; false
     /// when a stop came first.
-    fn collect(&mut self, budget: RoundBudget, tasks: &mut Vec<Submitted>) -> Result<bool> {
+    /// Takes trajectories off the queue until `budget` is met. The lag
+    /// window holds here too, at training time: a task that aged in the
+    /// queue past `max_policy_lag` versions behind `current` is dropped and
+    /// counted stale, so with `--max-policy-lag 0` every trained task was
+    /// acted by the weights it trains, as in-process (the actors' queued
+    /// rounds are otherwise 3 versions old with one actor).
+    fn collect(
+        &mut self,
+        budget: RoundBudget,
+        current: u64,
+        tasks: &mut Vec<Submitted>,
+    ) -> Result<bool> {
         let mut frames = 0;
+        let oldest = current.saturating_sub(self.opts.max_policy_lag);
         while !budget.met_by(tasks.len(), frames) {
             if self.stopping() {
                 return Ok(false);
@@ -434,6 +447,9 @@ impl Trainer {
                 .handle
                 .block_on(async { tokio::time::timeout(RECV_POLL, rx.recv()).await })
             {
+                Ok(Some(submitted)) if submitted.trajectory.policy_version < oldest => {
+                    self.metrics.inc_stale();
+                }
                 Ok(Some(submitted)) => {
                     frames += submitted.trajectory.len();
                     tasks.push(submitted);
@@ -481,7 +497,7 @@ impl Trainer {
         while learner.frames < cfg.run.total_frames {
             submitted.clear();
             let started = Instant::now();
-            let complete = self.collect(cfg.round_budget(), &mut submitted)?;
+            let complete = self.collect(cfg.round_budget(), learner.version(), &mut submitted)?;
             times.receive += started.elapsed().as_secs_f64();
             if !complete {
                 break;

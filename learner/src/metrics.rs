@@ -16,7 +16,7 @@
 //! | `bimrl_trajectories_received_total` | counter | trajectory messages received (any outcome) |
 //! | `bimrl_trajectories_accepted_total` | counter | trajectories queued for training |
 //! | `bimrl_trajectories_rejected_total{reason}` | counter | malformed trajectories, by fixed reason label |
-//! | `bimrl_trajectories_stale_total` | counter | trajectories outside the policy-lag window |
+//! | `bimrl_trajectories_stale_total` | counter | trajectories outside the policy-lag window (at arrival or when the trainer takes them) |
 //! | `bimrl_actors_connected` | gauge | actor incarnations registered by a handshake and not yet gone |
 //! | `bimrl_handshakes_total` | counter | handshakes answered |
 //! | `bimrl_actors_refused_total` | counter | handshakes refused because `--max-actors` actors were registered |

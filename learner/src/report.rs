@@ -568,6 +568,7 @@ mod tests {
                 seed,
                 frames: 1000,
                 actors,
+                max_policy_lag: None,
             },
             curve,
             final_eval: Some((row(1000, r4, s4), row(1000, r4, s4))),

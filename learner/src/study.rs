@@ -41,6 +41,10 @@ pub struct StudyGroup {
     /// Train through the distributed path: a learner serving gRPC on a
     /// local port and this many actor processes (default: in-process).
     pub actors: Option<usize>,
+    /// A distributed group's learner `--max-policy-lag` (default: the
+    /// learner's). 0 trains only on tasks acted by the current weights, as
+    /// in-process runs do; the run's method gains `-lagK`.
+    pub max_policy_lag: Option<u64>,
 }
 
 /// A study spec (TOML).
@@ -83,16 +87,23 @@ pub struct StudyRun {
     pub frames: u64,
     /// Actor processes feeding a gRPC learner; 0 = in-process.
     pub actors: usize,
+    /// The distributed learner's `--max-policy-lag`, when the group sets it.
+    pub max_policy_lag: Option<u64>,
 }
 
 impl StudyRun {
     /// What the report and the `--variants` filter call it: the variant, or
-    /// for a distributed run `VARIANT-grpc-Nactor(s)`.
+    /// for a distributed run `VARIANT-grpc-Nactor(s)`, `-lagK` added when
+    /// the group sets the policy-lag window.
     pub fn method(&self) -> String {
-        match self.actors {
-            0 => self.variant.clone(),
+        let base = match self.actors {
+            0 => return self.variant.clone(),
             1 => format!("{}-grpc-1actor", self.variant),
             n => format!("{}-grpc-{n}actors", self.variant),
+        };
+        match self.max_policy_lag {
+            Some(lag) => format!("{base}-lag{lag}"),
+            None => base,
         }
     }
 
@@ -163,6 +174,12 @@ impl StudySpec {
                      (leave `actors` out to train in-process)"
                 );
             }
+            if group.max_policy_lag.is_some() && group.actors.is_none() {
+                bail!(
+                    "group[{g}].max_policy_lag is set but the group trains in-process \
+                     (it applies to a distributed group: set `actors`)"
+                );
+            }
             for (i, task) in group.tasks.iter().enumerate() {
                 minigrid::lookup(task)
                     .map_err(|e| anyhow::anyhow!("group[{g}].tasks[{i}]: {e}"))?;
@@ -193,7 +210,8 @@ impl StudySpec {
                 for variant in &group.variants {
                     for &seed in &group.seeds {
                         let actors = group.actors.unwrap_or(0);
-                        let key = (task.clone(), variant.clone(), seed, actors);
+                        let lag = group.max_policy_lag;
+                        let key = (task.clone(), variant.clone(), seed, actors, lag);
                         if set.insert(key) {
                             out.push(StudyRun {
                                 task: task.clone(),
@@ -201,6 +219,7 @@ impl StudySpec {
                                 seed,
                                 frames: group.frames.unwrap_or(self.frames),
                                 actors,
+                                max_policy_lag: lag,
                             });
                         }
                     }
@@ -724,20 +743,27 @@ epochs = 1
         let text = format!(
             "{SPEC}[[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\n\
              seeds = [1]\nactors = 1\n[[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\n\
-             variants = [\"rl2\"]\nseeds = [1]\nactors = 3\n"
+             variants = [\"rl2\"]\nseeds = [1]\nactors = 3\n[[group]]\n\
+             tasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\nseeds = [1]\n\
+             actors = 1\nmax_policy_lag = 0\n"
         );
         let spec = StudySpec::parse(&text).expect("valid");
         let runs = spec.runs();
         assert_eq!(
             runs.len(),
-            11,
-            "9 in-process + 2 distributed beside rl2 seed 1"
+            12,
+            "9 in-process + 3 distributed beside rl2 seed 1"
         );
         let grpc: Vec<&StudyRun> = runs.iter().filter(|r| r.actors > 0).collect();
         assert_eq!(
             grpc.iter().map(|r| r.method()).collect::<Vec<_>>(),
-            ["rl2-grpc-1actor", "rl2-grpc-3actors"]
+            [
+                "rl2-grpc-1actor",
+                "rl2-grpc-3actors",
+                "rl2-grpc-1actor-lag0"
+            ]
         );
+        assert_eq!(grpc[2].max_policy_lag, Some(0));
         assert_eq!(
             grpc[0].dir(Path::new("o")),
             Path::new("o/MiniGrid-Empty-5x5-v0/rl2-grpc-1actor/seed-1")
@@ -801,6 +827,10 @@ epochs = 1
             (
                 SPEC.replace("frames = 500", "frames = 500\nactors = 0"),
                 "group[1].actors = 0",
+            ),
+            (
+                SPEC.replace("frames = 500", "frames = 500\nmax_policy_lag = 0"),
+                "group[1].max_policy_lag",
             ),
             (SPEC.replace("epochs = 1", "epochs = 0"), "ppo.epochs"),
             (

@@ -844,12 +844,31 @@ fn report_page(dir: &Path, spec: &Path) -> String {
 }
 
 /// Column `col` of a run's `metrics.csv` (0 = frames, 1 = updates).
-fn metrics_column(run: &Path, col: usize) -> Vec<u64> {
+fn metrics_column<T: std::str::FromStr>(run: &Path, col: usize) -> Vec<T>
+where
+    T::Err: std::fmt::Debug,
+{
     let csv = std::fs::read_to_string(run.join("metrics.csv")).expect("metrics");
     csv.lines()
         .skip(1)
-        .map(|l| l.split(',').nth(col).expect("column").parse().expect("int"))
+        .map(|l| {
+            l.split(',')
+                .nth(col)
+                .expect("column")
+                .parse()
+                .expect("a number")
+        })
         .collect()
+}
+
+/// The index of `name` in a run's `metrics.csv` header.
+fn metrics_index(run: &Path, name: &str) -> usize {
+    let csv = std::fs::read_to_string(run.join("metrics.csv")).expect("metrics");
+    let header = csv.lines().next().expect("header");
+    header
+        .split(',')
+        .position(|c| c == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header}"))
 }
 
 /// Pids of the live processes whose command line holds `needle`.
@@ -869,16 +888,21 @@ fn pids_with(needle: &str) -> Vec<u32> {
 /// A study group with `actors = 1` trains through a learner and an actor
 /// over gRPC: killed with SIGKILL, the study's learner checkpoints and both
 /// exit by themselves; started again it resumes the run, finishes it, stops
-/// the actor, and the report names the method.
+/// the actor, and the report names the method. The group's
+/// `max_policy_lag = 0` reaches the learner: every task it trained on was
+/// acted by the weights it trained (lag 0 in every update's row).
 #[test]
 fn a_study_trains_a_run_through_a_learner_and_an_actor() {
     let _turn = serial();
     let dir = scratch("study-grpc");
     let spec = dir.join("study.toml");
-    let text = tiny_study("grpc", 10_000, 2).replace("seeds = [1, 2]", "seeds = [1]\nactors = 1");
+    let text = tiny_study("grpc", 10_000, 2).replace(
+        "seeds = [1, 2]",
+        "seeds = [1]\nactors = 1\nmax_policy_lag = 0",
+    );
     std::fs::write(&spec, text).expect("spec");
-    let run = dir.join(format!("runs/{ENV}/rl2-grpc-1actor/seed-1"));
-    let actor_id = "study-Empty-5x5-v0-rl2-grpc-1actor-s1-1";
+    let run = dir.join(format!("runs/{ENV}/rl2-grpc-1actor-lag0/seed-1"));
+    let actor_id = "study-Empty-5x5-v0-rl2-grpc-1actor-lag0-s1-1";
     let args = vec![
         "study".to_owned(),
         spec.display().to_string(),
@@ -918,17 +942,22 @@ fn a_study_trains_a_run_through_a_learner_and_an_actor() {
         actor_log.contains("connected to the learner"),
         "{actor_log}"
     );
-    let frames = metrics_column(&run, 0);
+    let frames: Vec<u64> = metrics_column(&run, 0);
     assert!(frames.windows(2).all(|w| w[0] < w[1]), "{frames:?}");
-    let updates = metrics_column(&run, 1);
+    let updates: Vec<u64> = metrics_column(&run, 1);
     let want: Vec<u64> = (1..=updates.len() as u64).collect();
     assert_eq!(updates, want, "one row per update across the resume");
     assert!(frames.last().is_some_and(|&f| f >= 10_000), "{frames:?}");
+    let lag: Vec<f64> = metrics_column(&run, metrics_index(&run, "policy_lag_max"));
+    assert!(
+        lag.iter().all(|&l| l == 0.0),
+        "trained on stale tasks: {lag:?}"
+    );
     assert!(pids_with(actor_id).is_empty(), "the actor outlived its run");
     let md = report_page(&dir, &spec);
     assert!(
         md.lines()
-            .any(|l| l.starts_with("| rl2-grpc-1actor | 1 (1) |")),
+            .any(|l| l.starts_with("| rl2-grpc-1actor-lag0 | 1 (1) |")),
         "no finished distributed row in\n{md}"
     );
     let _ = std::fs::remove_dir_all(&dir);
@@ -996,7 +1025,7 @@ fn a_study_survives_interruption_resumes_and_reports() {
             log.contains("resumed from"),
             "seed {s} did not resume:\n{log}"
         );
-        let updates = metrics_column(&d, 1);
+        let updates: Vec<u64> = metrics_column(&d, 1);
         let want: Vec<u64> = (1..=updates.len() as u64).collect();
         assert_eq!(updates, want, "seed {s}: one row per update");
         let cfg = std::fs::read_to_string(d.join("config.toml")).expect("config");

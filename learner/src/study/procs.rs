@@ -91,6 +91,9 @@ pub(super) fn spawn(
             _ => {}
         }
         cmd.arg("--port").arg("0").arg("--exit-with-parent");
+        if let Some(lag) = run.max_policy_lag {
+            cmd.arg("--max-policy-lag").arg(lag.to_string());
+        }
         for k in 1..=run.actors {
             actor_args.push(vec![
                 "--num-envs".to_owned(),
