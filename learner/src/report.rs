@@ -201,7 +201,10 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             md,
             "A method named `VARIANT-grpc-1actor` (or `-Nactors`) is that variant trained \
              through the distributed path: a learner serving gRPC on a local port and that many \
-             actor processes, under the same config and budget as the in-process runs.\n"
+             actor processes, under the same config and budget as the in-process runs; \
+             `-lagK` added when its learner trained only on tasks acted at most K versions \
+             before its weights (`-lag0`: on-policy, as in-process; without it, the learner's \
+             default window, where one actor's tasks are 3 versions old).\n"
         );
     }
     let _ = writeln!(
