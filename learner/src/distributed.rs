@@ -423,9 +423,7 @@ impl Trainer {
     }
 
     /// Fills the empty `tasks` from the queue until `budget` is met; false
-    /// when a stop came first.
-    /// Takes trajectories off the queue until `budget` is met. The lag
-    /// window holds here too, at training time: a task that aged in the
+    /// when a stop came first. The lag window holds here too, at training time: a task that aged in the
     /// queue past `max_policy_lag` versions behind `current` is dropped and
     /// counted stale, so with `--max-policy-lag 0` every trained task was
     /// acted by the weights it trains, as in-process (the actors' queued

@@ -147,8 +147,8 @@ impl DecodePairs {
 }
 
 /// The reconstruction terms over the sampled pairs (the caller adds the
-/// KL), with their gradient already taken, `chunk` pairs at a time: each chunk's graph is built,
-/// differentiated and freed before the next, so the decoders' activations
+/// KL), with their gradient already taken, `chunk` pairs at a time: each
+/// chunk's graph is built, differentiated and freed before the next, so the decoders' activations
 /// are bounded by the chunk instead of growing with the tasks of a minibatch
 /// (24 × 24 pairs per task; at ~170 tasks per update they were most of the
 /// learner's peak memory). The decoders' gradients accumulate in place; the
