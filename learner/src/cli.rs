@@ -64,12 +64,15 @@ pub struct Args {
     /// Drop trajectories acted by weights more than K versions old (at
     /// arrival, and again when the trainer takes them off the queue; 0 =
     /// on-policy, as in-process training is, at the cost of the actors'
-    /// queued rounds). Measured (scripts/measure-policy-lag.sh, 2 cores,
-    /// default config): 1 actor trains on tasks 3 versions old, 4 actors on
-    /// tasks up to 9 old, and PPO's clip fraction is 0.16 at lag 3 and 0.13
-    /// at lag ≥ 4 — stale tasks still carry gradient, so 8 keeps them. But
-    /// BIMRL on N4-S5 through 1 actor at lag 3 learnt far later than the
-    /// in-process seeds (docs/results.md, the eleventh session).
+    /// queued rounds). Tasks inside the window train by decoupled PPO
+    /// (`ppo.decoupled`, on in the default config): clipped against the
+    /// current weights' policy and weighted by π_current / π_behaviour, so
+    /// a lag of a few versions does not anchor the policy to the one that
+    /// acted. Measured (scripts/measure-policy-lag.sh, 2 cores, default
+    /// config): 1 actor trains on tasks 3 versions old, 4 actors on tasks up
+    /// to 9 old. Plain PPO at that lag (clip against the behaviour policy)
+    /// kept BIMRL on N4-S5 near the uniform policy for 100 updates
+    /// (docs/results.md, the eleventh and twelfth sessions).
     #[arg(long, default_value_t = 8)]
     pub max_policy_lag: u64,
     /// Device: cpu or cuda.

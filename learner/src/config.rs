@@ -89,6 +89,22 @@ pub struct PpoConfig {
     pub normalize_advantages: bool,
     /// Truncated BPTT length in steps (0 = full BPTT over the whole task).
     pub tbptt: usize,
+    /// Decoupled PPO for tasks acted by older weights (a distributed
+    /// learner's policy lag): their ratio is clipped against the current
+    /// weights' policy, and their advantage weighted by π_current /
+    /// π_behaviour, truncated at `behaviour_weight_cap`. Tasks acted by the
+    /// current weights train exactly as with plain PPO. Absent in configs
+    /// written before it existed, which trained against the behaviour
+    /// policy: they get `false`.
+    #[serde(default)]
+    pub decoupled: bool,
+    /// Truncation ρ̄ of the behaviour importance weight (IMPALA's 1.0).
+    #[serde(default = "default_behaviour_weight_cap")]
+    pub behaviour_weight_cap: f64,
+}
+
+fn default_behaviour_weight_cap() -> f64 {
+    1.0
 }
 
 /// Optimisers and schedules.
@@ -414,6 +430,7 @@ impl TrainConfig {
         for (field, v) in [
             ("ppo.clip", self.ppo.clip),
             ("ppo.max_grad_norm", self.ppo.max_grad_norm),
+            ("ppo.behaviour_weight_cap", self.ppo.behaviour_weight_cap),
             ("optim.lr_policy", self.optim.lr_policy),
             ("optim.lr_model", self.optim.lr_model),
             ("optim.lr_hebb", self.optim.lr_hebb),
@@ -664,6 +681,21 @@ mod tests {
         assert!(!old.contains("chunk_pairs"));
         let parsed: TrainConfig = toml::from_str(&old).expect("an older config");
         assert_eq!(parsed.elbo.chunk_pairs, 8192);
+        // One written before decoupled PPO trained against the behaviour
+        // policy, and says so when it loads.
+        let old = TrainConfig::for_variant("bimrl")
+            .expect("bimrl")
+            .to_toml()
+            .replace("decoupled = true\n", "")
+            .replace("behaviour_weight_cap = 1.0\n", "");
+        assert!(!old.contains("decoupled") && !old.contains("behaviour_weight_cap"));
+        let parsed: TrainConfig = toml::from_str(&old).expect("an older config");
+        assert!(!parsed.ppo.decoupled);
+        assert_eq!(parsed.ppo.behaviour_weight_cap, 1.0);
+        let err = TrainConfig::resolve("bimrl", Some("[ppo]\nbehaviour_weight_cap = 0"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("ppo.behaviour_weight_cap"), "{err}");
         let err = TrainConfig::resolve("bimrl", Some("[ppo]\nbogus = 1"))
             .unwrap_err()
             .to_string();

@@ -423,11 +423,12 @@ impl Trainer {
     }
 
     /// Fills the empty `tasks` from the queue until `budget` is met; false
-    /// when a stop came first. The lag window holds here too, at training time: a task that aged in the
-    /// queue past `max_policy_lag` versions behind `current` is dropped and
-    /// counted stale, so with `--max-policy-lag 0` every trained task was
-    /// acted by the weights it trains, as in-process (the actors' queued
-    /// rounds are otherwise 3 versions old with one actor).
+    /// when a stop came first. The lag window holds here too, at training
+    /// time: a task that aged in the queue past `max_policy_lag` versions
+    /// behind `current` is dropped and counted stale, so with
+    /// `--max-policy-lag 0` every trained task was acted by the weights it
+    /// trains, as in-process (the actors' queued rounds are otherwise 3
+    /// versions old with one actor).
     fn collect(
         &mut self,
         budget: RoundBudget,
@@ -435,7 +436,7 @@ impl Trainer {
         tasks: &mut Vec<Submitted>,
     ) -> Result<bool> {
         let mut frames = 0;
-        let oldest = current.saturating_sub(self.opts.max_policy_lag);
+        let oldest = crate::service::oldest_accepted(current, self.opts.max_policy_lag);
         while !budget.met_by(tasks.len(), frames) {
             if self.stopping() {
                 return Ok(false);

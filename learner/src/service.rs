@@ -679,7 +679,7 @@ impl Shared {
             }
         };
         let version = traj.policy_version;
-        let oldest = current.saturating_sub(self.cfg.max_policy_lag);
+        let oldest = oldest_accepted(current, self.cfg.max_policy_lag);
         if version > current || version < oldest {
             return Verdict::Stale {
                 reason: format!(
@@ -689,6 +689,13 @@ impl Shared {
         }
         Verdict::Accepted(Box::new(traj))
     }
+}
+
+/// The oldest policy version the lag window accepts while the learner is at
+/// `current`: where a task arrives (the service) and where it is taken off
+/// the queue to train (the trainer), one rule.
+pub fn oldest_accepted(current: u64, max_policy_lag: u64) -> u64 {
+    current.saturating_sub(max_policy_lag)
 }
 
 fn ack(sequence: u64, outcome: pb::Outcome, reason: String, version: u64, credits: u32) -> pb::Ack {

@@ -15,8 +15,8 @@ use std::collections::BTreeMap;
 use common::model::decoders::Decoders;
 use common::model::layers::RunningNorm;
 use common::model::{
-    Agent, ExplorationBonus, RecurrentState, SequenceInputs, SequenceOutput, GROUP_HEBB_META,
-    GROUP_MODEL, GROUP_POLICY, OBS_DIM,
+    action_log_probs, Agent, ExplorationBonus, RecurrentState, SequenceInputs, SequenceOutput,
+    GROUP_HEBB_META, GROUP_MODEL, GROUP_POLICY, OBS_DIM,
 };
 use common::rollout::TaskTrajectory;
 use minigrid::splitmix::SplitMix64;
@@ -538,6 +538,8 @@ impl Learner {
         let out0 = tch::no_grad(|| self.forward(&batch.inputs, batch.b));
         self.lap("current-weights pass");
         let values0 = tensor_to_per_task(&out0.values, &batch.layout);
+        let (prox_log_probs, behaviour_weights) =
+            self.proximal_policy(tasks, &batch, &out0, &mut stats);
         let shaped = self.shaped_rewards(&refs, &batch, &out0, &mut stats);
         let (gamma, lambda) = (self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda);
         let mut advantages = Vec::with_capacity(tasks.len());
@@ -591,6 +593,7 @@ impl Learner {
                     &returns,
                     &values0,
                     &vp_targets,
+                    (&prox_log_probs, &behaviour_weights),
                     epoch,
                 );
                 for (k, v) in mb_stats {
@@ -640,6 +643,7 @@ impl Learner {
         returns: &[Vec<f32>],
         values0: &[Vec<f32>],
         vp_targets: &[Vec<f32>],
+        (prox_log_probs, behaviour_weights): (&[Vec<f32>], &[Vec<f32>]),
         epoch: usize,
     ) -> BTreeMap<&'static str, f64> {
         let mut refs: Vec<&TaskTrajectory> = chosen.iter().map(|&i| &tasks[i]).collect();
@@ -661,6 +665,7 @@ impl Learner {
         };
         let (advantages, returns) = (pad(advantages), pad(returns));
         let (old_values, vp_targets) = (pad(values0), pad(vp_targets));
+        let (prox_log_probs, behaviour_weights) = (pad(prox_log_probs), pad(behaviour_weights));
         self.lap("minibatch assembly");
 
         // Before any term: the ELBO's reconstruction takes its gradients as
@@ -679,6 +684,8 @@ impl Learner {
             returns,
             old_values,
             vp_targets,
+            prox_log_probs,
+            behaviour_weights,
         };
         let mut stats = BTreeMap::new();
         let ppo = self.ppo_terms(&mb, &mut stats);
@@ -769,6 +776,64 @@ impl Learner {
         self.skipped_in_row = 0;
         self.lap("clip, optimiser step");
         stats
+    }
+
+    /// The policy PPO's ratio is taken against, per task, and the weight of
+    /// each step's advantage. A task acted by the current weights gets its
+    /// behaviour log-probabilities and weight 1: plain PPO, bit for bit. A
+    /// task acted by older weights (policy lag, `ppo.decoupled`) gets the
+    /// current-weights pass as its proximal policy and the importance
+    /// weight min(π_current / π_behaviour, ρ̄) — decoupled PPO (Hilton et
+    /// al. 2022, arXiv:2110.00641) with IMPALA's truncation — so the clip
+    /// bounds each update's step from the current policy instead of
+    /// anchoring the policy to the one that acted, versions ago.
+    fn proximal_policy(
+        &self,
+        tasks: &[TaskTrajectory],
+        batch: &TaskBatch,
+        out0: &SequenceOutput,
+        stats: &mut UpdateStats,
+    ) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
+        let fresh = |t: &TaskTrajectory| t.policy_version >= self.updates;
+        if !self.cfg.ppo.decoupled || tasks.iter().all(fresh) {
+            return tasks
+                .iter()
+                .map(|t| (t.behaviour_log_probs.clone(), vec![1.0; t.len()]))
+                .unzip();
+        }
+        let current = tch::no_grad(|| action_log_probs(&out0.logits, &batch.actions));
+        let current = tensor_to_per_task(&current, &batch.layout);
+        let cap = self.cfg.ppo.behaviour_weight_cap as f32;
+        let (mut sum, mut truncated, mut steps) = (0.0f64, 0usize, 0usize);
+        let pairs = tasks
+            .iter()
+            .zip(current)
+            .map(|(t, cur)| {
+                if fresh(t) {
+                    return (t.behaviour_log_probs.clone(), vec![1.0; t.len()]);
+                }
+                let w: Vec<f32> = cur
+                    .iter()
+                    .zip(&t.behaviour_log_probs)
+                    .map(|(p, b)| {
+                        let rho = (p - b).exp();
+                        sum += f64::from(rho);
+                        truncated += usize::from(rho > cap);
+                        rho.min(cap)
+                    })
+                    .collect();
+                steps += w.len();
+                (cur, w)
+            })
+            .unzip();
+        if steps > 0 {
+            stats.insert("ppo/behaviour_weight_mean", sum / steps as f64);
+            stats.insert(
+                "ppo/behaviour_weight_truncated",
+                truncated as f64 / steps as f64,
+            );
+        }
+        pairs
     }
 
     fn skip_step(&mut self, reason: &'static str) {
@@ -1169,6 +1234,7 @@ mod tests {
     /// A second learner with `learner`'s weights (agent, heads, RND).
     fn twin(learner: &Learner, cfg: TrainConfig) -> Learner {
         let mut twin = Learner::new(cfg, Device::Cpu).expect("learner");
+        twin.updates = learner.updates;
         tch::no_grad(|| {
             twin.agent.vs.copy(&learner.agent.vs).expect("same agent");
             twin.decoders_vs
@@ -1280,6 +1346,84 @@ mod tests {
             let tasks = uneven_timeouts(&whole);
             assert_same_update(variant, &mut chunked, &mut whole, &tasks, 1e-5);
         }
+    }
+
+    /// Decoupled PPO: tasks acted by the current weights train as plain
+    /// PPO, bit for bit; tasks acted versions ago are clipped against the
+    /// current weights (their first pass has ratio 1, nothing clipped) and
+    /// weighted by min(π_current / π_behaviour, ρ̄).
+    #[test]
+    fn decoupled_ppo_is_plain_ppo_on_fresh_tasks_and_reanchors_stale_ones() {
+        let env = "MiniGrid-MultiRoom-N2-S4-v0";
+        // A fast policy learning rate, so three updates move the policy
+        // past the clip (the twins below train at the default rate).
+        let mut warm_up = tiny("bimrl", env);
+        warm_up.optim.lr_policy = 0.02;
+        let mut learner = Learner::new(warm_up, Device::Cpu).expect("learner");
+        assert!(learner.cfg.ppo.decoupled, "the default config decouples");
+        let stale = collect(&learner, 3);
+        for _ in 0..3 {
+            let fresh = collect(&learner, 3);
+            learner.update(&fresh);
+        }
+        let mut plain_cfg = tiny("bimrl", env);
+        plain_cfg.ppo.decoupled = false;
+
+        // The proximal policy of stale tasks is the current weights' pass.
+        let refs: Vec<&TaskTrajectory> = stale.iter().collect();
+        let batch = learner.batch(&refs);
+        let out0 = tch::no_grad(|| learner.forward(&batch.inputs, batch.b));
+        let mut stats = UpdateStats::new();
+        let (prox, w) = learner.proximal_policy(&stale, &batch, &out0, &mut stats);
+        let recomputed = tensor_to_per_task(
+            &action_log_probs(
+                &learner.forward(&batch.inputs, batch.b).logits,
+                &batch.actions,
+            ),
+            &batch.layout,
+        );
+        let cap = learner.cfg.ppo.behaviour_weight_cap as f32;
+        let (mut moved, mut below) = (0, 0);
+        for (i, t) in stale.iter().enumerate() {
+            for s in 0..t.len() {
+                let (p, b) = (prox[i][s], t.behaviour_log_probs[s]);
+                assert!((recomputed[i][s] - p).abs() < 1e-5, "task {i} step {s}");
+                moved += usize::from((p - b).abs() > 1e-3);
+                let rho = (p - b).exp().min(cap);
+                assert!(
+                    (w[i][s] - rho).abs() <= 1e-6 * rho,
+                    "weight {} vs {rho}",
+                    w[i][s]
+                );
+                below += usize::from(w[i][s] < cap - 1e-3);
+            }
+        }
+        assert!(
+            moved > 0 && below > 0,
+            "moved {moved}, below the cap {below}"
+        );
+        assert!(stats["ppo/behaviour_weight_mean"] > 0.0);
+        let plain = twin(&learner, plain_cfg.clone());
+        let (prox, w) = plain.proximal_policy(&stale, &batch, &out0, &mut stats);
+        for (i, t) in stale.iter().enumerate() {
+            assert_eq!(prox[i], t.behaviour_log_probs);
+            assert!(w[i].iter().all(|&x| x == 1.0));
+        }
+
+        // One update on the stale tasks (1 epoch, 1 minibatch): decoupled,
+        // nothing is clipped; plain PPO clips against the old policy.
+        let mut decoupled = twin(&learner, tiny("bimrl", env));
+        let mut plain = twin(&learner, plain_cfg.clone());
+        let (d, p) = (decoupled.update(&stale), plain.update(&stale));
+        assert_eq!(d["clipfrac_lag/3"], 0.0, "{d:?}");
+        assert!(p["clipfrac_lag/3"] > 0.0, "{p:?}");
+
+        // Fresh tasks: the same update as plain PPO, to the bit.
+        let fresh = collect(&learner, 3);
+        let mut decoupled = twin(&learner, tiny("bimrl", env));
+        let mut plain = twin(&learner, plain_cfg);
+        let (a, b) = assert_same_update("fresh", &mut decoupled, &mut plain, &fresh, 0.0);
+        assert_eq!(a["losses/policy"], b["losses/policy"]);
     }
 
     #[test]

@@ -44,6 +44,11 @@ pub(super) struct Minibatch<'a> {
     pub returns: Tensor,
     pub old_values: Tensor,
     pub vp_targets: Tensor,
+    /// `[T, B]` log-probabilities of the proximal policy PPO clips against
+    /// (the behaviour policy's, or the current weights' for stale tasks)
+    /// and the weights of the advantages (`Learner::proximal_policy`).
+    pub prox_log_probs: Tensor,
+    pub behaviour_weights: Tensor,
 }
 
 impl Minibatch<'_> {
@@ -126,13 +131,10 @@ impl Learner {
         } else {
             mb.advantages.shallow_clone()
         };
-        let pl = policy_loss(
-            &logp,
-            &mb.batch.behaviour_log_probs,
-            &adv,
-            p.clip,
-            &mb.policy_mask,
-        );
+        // The weights are ≥ 0, so weighting the advantage weights the
+        // clipped surrogate's min term by term.
+        let adv = adv * &mb.behaviour_weights;
+        let pl = policy_loss(&logp, &mb.prox_log_probs, &adv, p.clip, &mb.policy_mask);
         let vl = value_loss(
             &out.values,
             &mb.old_values,
@@ -145,7 +147,7 @@ impl Learner {
                 .min(CLIPFRAC_BY_LAG.len() - 1)
         };
         let clipped = tch::no_grad(|| {
-            let ratio = (&logp - &mb.batch.behaviour_log_probs).exp();
+            let ratio = (&logp - &mb.prox_log_probs).exp();
             let c = (ratio - 1.0).abs().gt(p.clip).to_kind(Kind::Float) * &mb.policy_mask;
             let per_task = |x: &Tensor| tensor_to_per_task(x, &mb.batch.layout);
             (per_task(&c), per_task(&mb.policy_mask))
