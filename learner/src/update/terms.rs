@@ -44,10 +44,12 @@ pub(super) struct Minibatch<'a> {
     pub returns: Tensor,
     pub old_values: Tensor,
     pub vp_targets: Tensor,
-    /// `[T, B]` log-probabilities of the proximal policy PPO clips against
-    /// (the behaviour policy's, or the current weights' for stale tasks)
-    /// and the weights of the advantages (`Learner::proximal_policy`).
+    /// `[T, B]` log-probabilities of the proximal policy PPO clips against:
+    /// the behaviour policy's, or the current weights' for stale tasks
+    /// (`Learner::proximal_policy`).
     pub prox_log_probs: Tensor,
+    /// `[T, B]` weights of the advantages: 1, or the truncated ratio
+    /// π_current / π_behaviour for stale tasks.
     pub behaviour_weights: Tensor,
 }
 
