@@ -795,11 +795,9 @@ impl Learner {
         stats: &mut UpdateStats,
     ) -> (Vec<Vec<f32>>, Vec<Vec<f32>>) {
         let fresh = |t: &TaskTrajectory| t.policy_version >= self.updates;
+        let plain = |t: &TaskTrajectory| (t.behaviour_log_probs.clone(), vec![1.0; t.len()]);
         if !self.cfg.ppo.decoupled || tasks.iter().all(fresh) {
-            return tasks
-                .iter()
-                .map(|t| (t.behaviour_log_probs.clone(), vec![1.0; t.len()]))
-                .unzip();
+            return tasks.iter().map(plain).unzip();
         }
         let current = tch::no_grad(|| action_log_probs(&out0.logits, &batch.actions));
         let current = tensor_to_per_task(&current, &batch.layout);
@@ -810,7 +808,7 @@ impl Learner {
             .zip(current)
             .map(|(t, cur)| {
                 if fresh(t) {
-                    return (t.behaviour_log_probs.clone(), vec![1.0; t.len()]);
+                    return plain(t);
                 }
                 let w: Vec<f32> = cur
                     .iter()

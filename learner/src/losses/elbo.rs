@@ -148,15 +148,15 @@ impl DecodePairs {
 
 /// The reconstruction terms over the sampled pairs (the caller adds the
 /// KL), with their gradient already taken, `chunk` pairs at a time: each
-/// chunk's graph is built, differentiated and freed before the next, so the decoders' activations
-/// are bounded by the chunk instead of growing with the tasks of a minibatch
-/// (24 × 24 pairs per task; at ~170 tasks per update they were most of the
-/// learner's peak memory). The decoders' gradients accumulate in place; the
-/// latent's comes back as `latent_grad`, for the caller to pass on to the
-/// encoder (`(latent · grad).sum()` in its own backward). `scale` weighs the
-/// state, reward and action terms in that gradient. The returned terms hold
-/// values only; a minibatch's loss and gradients equal the unchunked ones
-/// up to the order of float sums.
+/// chunk's graph is built, differentiated and freed before the next, so the
+/// decoders' activations are bounded by the chunk instead of growing with
+/// the tasks of a minibatch (24 × 24 pairs per task; at ~170 tasks per
+/// update they were most of the learner's peak memory). The decoders'
+/// gradients accumulate in place; the latent's comes back as `latent_grad`,
+/// for the caller to pass on to the encoder (`(latent · grad).sum()` in its
+/// own backward). `scale` weighs the state, reward and action terms in that
+/// gradient. The returned terms hold values only; a minibatch's loss and
+/// gradients equal the unchunked ones up to the order of float sums.
 pub fn reconstruction_backward(
     dec: &Decoders,
     data: &ElboData,
