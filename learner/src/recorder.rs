@@ -319,10 +319,13 @@ fn open_csv(path: &Path, resumed: bool, header: &str, updates: u64) -> Result<Fi
 }
 
 /// Opens one of a run dir's CSVs for appending. With `keep` (a resumed run)
-/// an existing file keeps its header and the rows `keep` accepts — not those
-/// of updates past the checkpoint, nor a torn last line — and a file with
-/// another header is refused; otherwise, or when there is no file, it starts
-/// fresh with `header`.
+/// an existing file keeps the rows `keep` accepts — not those of updates past
+/// the checkpoint, nor a torn last line. A file written by a build with fewer
+/// columns is rewritten under `header` (its cells moved by column name, the
+/// new columns `NaN` in its rows), so a diagnostic column can be added without
+/// stranding the runs in flight; a file holding a column this build does not
+/// write is refused, naming it, and left as it was. Otherwise, or when there
+/// is no file, it starts fresh with `header`.
 pub(crate) fn open_csv_keeping(
     path: &Path,
     header: &str,
@@ -331,15 +334,15 @@ pub(crate) fn open_csv_keeping(
     if let Some(keep) = keep.filter(|_| path.is_file()) {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        if text.lines().next() != Some(header) {
-            bail!(
-                "{} has other columns than this build writes (written by another version): \
-                 move it away or start a new run dir",
+        let old_header = text.lines().next().unwrap_or_default();
+        let rows = migrate_rows(old_header, header, text.lines().skip(1)).with_context(|| {
+            format!(
+                "{} was written by another version: move it away or start a new run dir",
                 path.display()
-            );
-        }
+            )
+        })?;
         let mut body = format!("{header}\n");
-        for line in text.lines().skip(1).filter(|line| keep(line)) {
+        for line in rows.iter().filter(|line| keep(line)) {
             body.push_str(line);
             body.push('\n');
         }
@@ -352,6 +355,53 @@ pub(crate) fn open_csv_keeping(
     let mut f = File::create(path).with_context(|| format!("creating {}", path.display()))?;
     writeln!(f, "{header}")?;
     Ok(f)
+}
+
+/// The rows of a CSV with `old` columns rewritten for `new` ones: cells by
+/// column name, `NaN` where `old` lacks the column. A row with another cell
+/// count than `old` (a torn last line) is dropped. Refused when `old` has a
+/// column `new` lacks (its data would be lost) or names a column twice.
+fn migrate_rows<'a>(
+    old: &str,
+    new: &str,
+    rows: impl Iterator<Item = &'a str>,
+) -> Result<Vec<String>> {
+    if old == new {
+        return Ok(rows.map(str::to_owned).collect());
+    }
+    let old_cols: Vec<&str> = old.split(',').collect();
+    let new_cols: Vec<&str> = new.split(',').collect();
+    let lost: Vec<&str> = old_cols
+        .iter()
+        .filter(|c| !new_cols.contains(c))
+        .copied()
+        .collect();
+    if !lost.is_empty() {
+        bail!(
+            "it has columns this build does not write: {}",
+            lost.join(", ")
+        );
+    }
+    if (1..old_cols.len()).any(|i| old_cols[..i].contains(&old_cols[i])) {
+        bail!("its header names a column twice: {old}");
+    }
+    // new column i takes old cell source[i], or NaN.
+    let source: Vec<Option<usize>> = new_cols
+        .iter()
+        .map(|c| old_cols.iter().position(|o| o == c))
+        .collect();
+    Ok(rows
+        .filter_map(|row| {
+            let cells: Vec<&str> = row.split(',').collect();
+            (cells.len() == old_cols.len()).then(|| {
+                source
+                    .iter()
+                    .map(|s| s.map_or("NaN", |i| cells[i]))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+        })
+        .collect())
 }
 
 /// The `updates` column (the second) of a CSV row.
@@ -524,7 +574,30 @@ mod tests {
             .err()
             .map(|e| format!("{e:#}"))
             .unwrap_or_default();
-        assert!(err.contains("other columns"), "{err}");
+        assert!(err.contains("does not write: old_column"), "{err}");
+        assert!(std::fs::read_to_string(&csv)
+            .expect("csv")
+            .contains("old_column"));
+
+        // A file from a build without the `fps` column resumes, NaN there.
+        let older: String = text
+            .lines()
+            .map(|l| {
+                let mut cells: Vec<&str> = l.split(',').collect();
+                cells.remove(2);
+                cells.join(",") + "\n"
+            })
+            .collect();
+        assert!(older.starts_with("frames,updates,wall_s,"));
+        std::fs::write(&csv, &older).expect("edit");
+        let again = train_in_process(tiny(first.frames + 1), &dir, Device::Cpu, &opts, |_| {})
+            .expect("a run resumed across a new column");
+        assert!(again.updates > first.updates);
+        let fps = column(&csv, "fps");
+        let kept = first.updates as usize;
+        assert!(fps[..kept].iter().all(|c| c == "NaN"), "{fps:?}");
+        assert!(fps[kept..].iter().all(|c| c != "NaN"), "{fps:?}");
+        assert_eq!(column(&csv, "frames").len(), again.updates as usize);
         std::fs::remove_dir_all(&dir).ok();
     }
 
@@ -625,6 +698,42 @@ mod tests {
         let meta = checkpoint::read_meta(&newest).expect("meta");
         assert_eq!(meta.updates, again.updates);
         assert_eq!(meta.tasks, Some(tasks.iter().sum()));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+    #[test]
+    fn a_csv_from_a_build_with_fewer_columns_is_migrated_by_name() {
+        let dir = std::env::temp_dir().join(format!("bimrl-csv-migrate-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("metrics.csv");
+        // Written by an older build: no `b` column, `d` before `c`; the
+        // last line was torn by a kill.
+        std::fs::write(&path, "frames,updates,d,c\n10,1,4,3\n20,2,8,6\n30,3,1\n").expect("write");
+        let keep = |line: &str| row_updates(line).is_some_and(|u| u <= 2);
+        let mut f = open_csv_keeping(&path, "frames,updates,b,c,d", Some(&keep)).expect("open");
+        writeln!(f, "30,3,0.5,9,12").expect("append");
+        drop(f);
+        assert_eq!(
+            std::fs::read_to_string(&path).expect("read"),
+            "frames,updates,b,c,d\n10,1,NaN,3,4\n20,2,NaN,6,8\n30,3,0.5,9,12\n"
+        );
+        // The same header again: rows kept as they are.
+        let again = open_csv_keeping(&path, "frames,updates,b,c,d", Some(&keep)).expect("reopen");
+        drop(again);
+        assert_eq!(
+            std::fs::read_to_string(&path).expect("read"),
+            "frames,updates,b,c,d\n10,1,NaN,3,4\n20,2,NaN,6,8\n"
+        );
+
+        // A column this build does not write is refused, by name, and the
+        // file is left alone.
+        let before = std::fs::read_to_string(&path).expect("read");
+        let err = format!(
+            "{:#}",
+            open_csv_keeping(&path, "frames,updates,c,d", Some(&keep)).expect_err("a lost column")
+        );
+        assert!(err.contains("metrics.csv"), "{err}");
+        assert!(err.contains("does not write: b"), "{err}");
+        assert_eq!(std::fs::read_to_string(&path).expect("read"), before);
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -57,7 +57,7 @@ pub struct TrainSummary {
 /// The `metrics.csv` columns read from an update's statistics: (column,
 /// stats key). Tools rely on these names; a column is NaN where the variant
 /// has no such part or the update did not measure it.
-pub const STAT_COLUMNS: [(&str, &str); 42] = [
+pub const STAT_COLUMNS: [(&str, &str); 44] = [
     ("loss_total", "losses/total"),
     ("loss_policy", "losses/policy"),
     ("loss_value", "losses/value"),
@@ -90,6 +90,11 @@ pub const STAT_COLUMNS: [(&str, &str); 42] = [
     ("clipfrac_lag2", "clipfrac_lag/2"),
     ("clipfrac_lag3", "clipfrac_lag/3"),
     ("clipfrac_lag4plus", "clipfrac_lag/4+"),
+    ("behaviour_weight_mean", "ppo/behaviour_weight_mean"),
+    (
+        "behaviour_weight_truncated",
+        "ppo/behaviour_weight_truncated",
+    ),
     ("lr_policy", "optim/lr_policy"),
     ("lr_model", "optim/lr_model"),
     ("updates_skipped", "guard/skipped_total"),
