@@ -358,9 +358,10 @@ pub(crate) fn open_csv_keeping(
 }
 
 /// The rows of a CSV with `old` columns rewritten for `new` ones: cells by
-/// column name, `NaN` where `old` lacks the column. A row with another cell
-/// count than `old` (a torn last line) is dropped. Refused when `old` has a
-/// column `new` lacks (its data would be lost) or names a column twice.
+/// column name, `NaN` where `old` lacks the column, and a row with another
+/// cell count than `old` (a torn last line) dropped; under an unchanged header
+/// the rows come back as they are. Refused when `old` has a column `new`
+/// lacks (its data would be lost) or names a column twice.
 fn migrate_rows<'a>(
     old: &str,
     new: &str,
@@ -558,7 +559,7 @@ mod tests {
     }
 
     #[test]
-    fn a_resumed_run_refuses_csvs_of_other_columns() {
+    fn a_resumed_run_migrates_csvs_of_fewer_columns_and_refuses_unknown_ones() {
         let dir = std::env::temp_dir().join(format!("bimrl-csv-cols-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let opts = InProcessOptions {
@@ -700,6 +701,7 @@ mod tests {
         assert_eq!(meta.tasks, Some(tasks.iter().sum()));
         std::fs::remove_dir_all(&dir).ok();
     }
+
     #[test]
     fn a_csv_from_a_build_with_fewer_columns_is_migrated_by_name() {
         let dir = std::env::temp_dir().join(format!("bimrl-csv-migrate-{}", std::process::id()));
