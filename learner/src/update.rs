@@ -363,39 +363,32 @@ impl Learner {
     ) -> Option<(Tensor, Tensor, Tensor)> {
         let dec = self.decoders.as_ref()?;
         let m = decoder_latent(out)?;
-        let rows = (batch.t_len * batch.b) as usize;
-        let h = 1 + dec.n_step();
-        let flat = |x: &Tensor, last: i64| x.reshape([rows as i64, last]);
-        let obs = flat(&batch.obs, OBS_DIM);
-        let next = flat(&batch.next_obs, OBS_DIM);
-        let actions = batch.actions.reshape([rows as i64, 1]).repeat([1, h]);
-        let rewards = batch.rewards.reshape([rows as i64]);
-        let zeros = Tensor::zeros([rows as i64], (Kind::Float, self.device));
+        let rows = batch.t_len * batch.b;
+        let obs = batch.obs.reshape([rows, OBS_DIM]);
+        let next = batch.next_obs.reshape([rows, OBS_DIM]);
+        let actions = batch.actions.reshape([rows]);
+        let rewards = batch.rewards.reshape([rows]);
+        let zeros = Tensor::zeros([rows], (Kind::Float, self.device));
         Some(tch::no_grad(|| {
-            let e_s = dec
-                .predict_states(&m, &obs, &actions)
-                .map(|p| {
-                    (p.select(1, 0) - &next)
-                        .square()
-                        .mean_dim(1, false, Kind::Float)
-                })
+            let (states, success, action_logits) = dec.one_step_predictions(
+                &m,
+                &dec.embed_states(&obs),
+                &dec.embed_states(&next),
+                &dec.embed_actions(&actions),
+            );
+            let e_s = states
+                .map(|p| (p - &next).square().mean_dim(1, false, Kind::Float))
                 .unwrap_or_else(|| zeros.shallow_clone());
-            let states = next.unsqueeze(1).repeat([1, h, 1]);
-            let states = Tensor::cat(&[obs.unsqueeze(1), states], 1);
-            let e_a = dec
-                .predict_actions(&m, &states)
+            let e_a = action_logits
                 .map(|l| {
-                    -l.select(1, 0)
-                        .log_softmax(-1, Kind::Float)
-                        .gather(1, &actions.narrow(1, 0, 1), false)
+                    -l.log_softmax(-1, Kind::Float)
+                        .gather(1, &actions.unsqueeze(1), false)
                         .squeeze_dim(1)
                 })
                 .unwrap_or_else(|| zeros.shallow_clone());
-            let next_h = next.unsqueeze(1).repeat([1, h, 1]);
-            let e_r = dec
-                .predict_rewards(&m, &next_h, &actions)
+            let e_r = success
                 .map(|l| {
-                    l.select(1, 0).binary_cross_entropy_with_logits::<Tensor>(
+                    l.binary_cross_entropy_with_logits::<Tensor>(
                         &rewards.gt(0.0).to_kind(Kind::Float),
                         None,
                         None,

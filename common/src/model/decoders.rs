@@ -65,9 +65,19 @@ impl Body {
         }
     }
 
+    fn features(&self, x: &Tensor) -> Tensor {
+        self.fc2.forward(&self.fc1.forward(x).relu()).relu()
+    }
+
+    /// The one-step head alone, `x [P, in]` → `[P, out]`: horizon 0 of
+    /// [`Body::forward`], without the n-step GRU.
+    fn one_step(&self, x: &Tensor) -> Tensor {
+        self.head.forward(&self.features(x))
+    }
+
     /// `x [P, in]`, `steps [n][P, step_in]` → `[P, 1 + n, out]`.
     fn forward(&self, x: &Tensor, steps: &[Tensor]) -> Tensor {
-        let feat = self.fc2.forward(&self.fc1.forward(x).relu()).relu();
+        let feat = self.features(x);
         let mut outs = vec![self.head.forward(&feat)];
         if let Some(ns) = &self.n_step {
             let mut h = ns.init2.forward(&ns.init1.forward(&feat).relu());
@@ -156,11 +166,13 @@ impl Decoders {
             .map_or(0, |(_, _, body)| body.horizons() as i64 - 1)
     }
 
-    fn emb_s(&self, s: &Tensor) -> Tensor {
+    /// The shared state embedding `[…, se]` of observations `[…, 148]`.
+    pub fn embed_states(&self, s: &Tensor) -> Tensor {
         self.state_embed.forward(s).relu()
     }
 
-    fn emb_a(&self, a: &Tensor) -> Tensor {
+    /// The shared action embedding `[…, ae]` of int64 actions `[…]`.
+    pub fn embed_actions(&self, a: &Tensor) -> Tensor {
         self.action_embed
             .forward(&a.to_kind(Kind::Float).unsqueeze(-1))
             .relu()
@@ -174,19 +186,26 @@ impl Decoders {
         s_j: &Tensor,
         actions: &Tensor,
     ) -> Option<Tensor> {
+        self.predict_states_embedded(
+            latent,
+            &self.embed_states(s_j),
+            &self.embed_actions(actions),
+        )
+    }
+
+    /// [`Decoders::predict_states`] from embedded inputs: `s_j [P, se]`,
+    /// actions `[P, 1 + n, ae]`. The ELBO embeds each frame once and gathers
+    /// the embeddings per pair (a pair's rows repeat across pairs).
+    pub fn predict_states_embedded(
+        &self,
+        latent: &Tensor,
+        s_j: &Tensor,
+        actions: &Tensor,
+    ) -> Option<Tensor> {
         let body = self.state.as_ref()?;
-        let x = Tensor::cat(
-            &[
-                latent.shallow_clone(),
-                self.emb_s(s_j),
-                self.emb_a(&actions.select(1, 0)),
-            ],
-            1,
-        );
-        let steps: Vec<Tensor> = (1..body.horizons() as i64)
-            .map(|i| self.emb_a(&actions.select(1, i)))
-            .collect();
-        Some(body.forward(&x, &steps))
+        let a = actions.unbind(1);
+        let x = Tensor::cat(&[latent, s_j, &a[0]], 1);
+        Some(body.forward(&x, &a[1..body.horizons()]))
     }
 
     /// Success logits `[P, 1 + n]` of r_{j+1}.. from the latent, the next
@@ -197,45 +216,67 @@ impl Decoders {
         next_states: &Tensor,
         actions: &Tensor,
     ) -> Option<Tensor> {
+        self.predict_rewards_embedded(
+            latent,
+            &self.embed_states(next_states),
+            &self.embed_actions(actions),
+        )
+    }
+
+    /// [`Decoders::predict_rewards`] from embedded next states
+    /// `[P, 1 + n, se]` and actions `[P, 1 + n, ae]`.
+    pub fn predict_rewards_embedded(
+        &self,
+        latent: &Tensor,
+        next_states: &Tensor,
+        actions: &Tensor,
+    ) -> Option<Tensor> {
         let body = self.reward.as_ref()?;
-        let x = Tensor::cat(
-            &[
-                latent.shallow_clone(),
-                self.emb_s(&next_states.select(1, 0)),
-                self.emb_a(&actions.select(1, 0)),
-            ],
-            1,
-        );
-        let steps: Vec<Tensor> = (1..body.horizons() as i64)
-            .map(|i| {
-                Tensor::cat(
-                    &[
-                        self.emb_s(&next_states.select(1, i)),
-                        self.emb_a(&actions.select(1, i)),
-                    ],
-                    1,
-                )
-            })
-            .collect();
-        Some(body.forward(&x, &steps).squeeze_dim(2))
+        let steps = Tensor::cat(&[next_states, actions], 2).unbind(1);
+        let x = Tensor::cat(&[latent, &steps[0]], 1);
+        Some(body.forward(&x, &steps[1..body.horizons()]).squeeze_dim(2))
     }
 
     /// Action logits `[P, 1 + n, 7]` of a_j.. from the latent and the states
     /// `s_j, s_{j+1}, … [P, 2 + n, 148]` (inverse dynamics).
     pub fn predict_actions(&self, latent: &Tensor, states: &Tensor) -> Option<Tensor> {
+        self.predict_actions_embedded(latent, &self.embed_states(states))
+    }
+
+    /// [`Decoders::predict_actions`] from embedded states `[P, 2 + n, se]`.
+    pub fn predict_actions_embedded(&self, latent: &Tensor, states: &Tensor) -> Option<Tensor> {
         let body = self.action.as_ref()?;
-        let x = Tensor::cat(
-            &[
-                latent.shallow_clone(),
-                self.emb_s(&states.select(1, 0)),
-                self.emb_s(&states.select(1, 1)),
-            ],
-            1,
-        );
-        let steps: Vec<Tensor> = (1..body.horizons() as i64)
-            .map(|i| self.emb_s(&states.select(1, i + 1)))
-            .collect();
-        Some(body.forward(&x, &steps))
+        let s = states.unbind(1);
+        let x = Tensor::cat(&[latent, &s[0], &s[1]], 1);
+        Some(body.forward(&x, &s[2..1 + body.horizons()]))
+    }
+
+    /// The one-step predictions of every ELBO decoder for `M` transitions,
+    /// from the latent `[M, d]` and the embedded state `[M, se]`, next state
+    /// `[M, se]` and action `[M, ae]`: next states `[M, 148]`, success
+    /// logits `[M]`, action logits `[M, 7]` (each `None` without its
+    /// decoder). Horizon 0 of the `predict_*` calls, without their n-step
+    /// GRUs: what the curiosity bonuses read.
+    pub fn one_step_predictions(
+        &self,
+        latent: &Tensor,
+        state: &Tensor,
+        next_state: &Tensor,
+        action: &Tensor,
+    ) -> (Option<Tensor>, Option<Tensor>, Option<Tensor>) {
+        let state_pred = self
+            .state
+            .as_ref()
+            .map(|b| b.one_step(&Tensor::cat(&[latent, state, action], 1)));
+        let reward = self.reward.as_ref().map(|b| {
+            b.one_step(&Tensor::cat(&[latent, next_state, action], 1))
+                .squeeze_dim(1)
+        });
+        let action_logits = self
+            .action
+            .as_ref()
+            .map(|b| b.one_step(&Tensor::cat(&[latent, state, next_state], 1)));
+        (state_pred, reward, action_logits)
     }
 
     /// Level-2 value predictions `[P, 1 + n]` of G(s_{j+1}).. from o2 `[P, 16]`,
@@ -263,6 +304,53 @@ mod tests {
     use super::*;
     use crate::model::ModelConfig;
     use tch::Device;
+
+    #[test]
+    fn one_step_predictions_are_horizon_zero_of_the_full_decoders() {
+        tch::manual_seed(7);
+        let cfg = ModelConfig::preset("bimrl", 20).expect("bimrl");
+        let vs = nn::VarStore::new(Device::Cpu);
+        let dec = Decoders::new(vs.root(), &cfg).expect("decoders");
+        let (m, h) = (6, 1 + dec.n_step());
+        let latent = Tensor::randn([m, Decoders::latent_size(&cfg)], (Kind::Float, Device::Cpu));
+        let states = Tensor::rand([m, 1 + h, OBS_DIM], (Kind::Float, Device::Cpu));
+        let actions = Tensor::randint(7, [m, h], (Kind::Int64, Device::Cpu));
+        let (s_j, next) = (states.select(1, 0), states.narrow(1, 1, h));
+        let full_states = dec.predict_states(&latent, &s_j, &actions).expect("state");
+        let full_rewards = dec
+            .predict_rewards(&latent, &next, &actions)
+            .expect("reward");
+        let full_actions = dec.predict_actions(&latent, &states).expect("action");
+        let (one_s, one_r, one_a) = dec.one_step_predictions(
+            &latent,
+            &dec.embed_states(&s_j),
+            &dec.embed_states(&next.select(1, 0)),
+            &dec.embed_actions(&actions.select(1, 0)),
+        );
+        let close = |a: &Tensor, b: &Tensor| {
+            let diff = (a - b).abs().max().double_value(&[]);
+            assert!(diff < 1e-6, "one-step differs by {diff}");
+        };
+        close(&one_s.expect("state"), &full_states.select(1, 0));
+        close(&one_r.expect("reward"), &full_rewards.select(1, 0));
+        close(&one_a.expect("action"), &full_actions.select(1, 0));
+        // The later horizons read the later actions: another last action
+        // moves the last horizon and no other.
+        let other = Tensor::cat(
+            &[
+                actions.narrow(1, 0, h - 1),
+                (actions.narrow(1, h - 1, 1) + 1).remainder(7),
+            ],
+            1,
+        );
+        let moved = dec.predict_states(&latent, &s_j, &other).expect("state");
+        close(&moved.narrow(1, 0, h - 1), &full_states.narrow(1, 0, h - 1));
+        let last = (moved.select(1, h - 1) - full_states.select(1, h - 1))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert!(last > 0.0, "the last horizon ignores its action");
+    }
 
     #[test]
     fn the_no_nstep_ablation_keeps_the_value_decoders_horizon() {

@@ -73,6 +73,96 @@ impl LinearStack {
     }
 }
 
+impl LinearStack {
+    /// Whether the stack ends in a ReLU (which [`LinearStack::affine`] leaves out).
+    pub fn ends_in_relu(&self) -> bool {
+        self.final_relu
+    }
+
+    /// The stack as one affine map (it has no activation between layers;
+    /// a final ReLU, if any, is the caller's to apply).
+    pub fn affine(&self) -> Affine {
+        let mut map = Affine::of(&self.layers[0]);
+        for layer in &self.layers[1..] {
+            map = map.then(layer);
+        }
+        map
+    }
+}
+
+/// An affine map `x ↦ x·Wᵀ + b` composed from linear layers with nothing
+/// between them. A recurrent step pays one `linear` (and one backward node
+/// pair) for a whole chain when the chain is composed once per forward
+/// call; gradients reach every layer's parameters through the products.
+#[derive(Debug)]
+pub struct Affine {
+    /// `[out, in]`.
+    pub w: Tensor,
+    /// `[out]`.
+    pub b: Option<Tensor>,
+}
+
+impl Affine {
+    /// One layer.
+    pub fn of(layer: &nn::Linear) -> Affine {
+        Affine {
+            w: layer.ws.shallow_clone(),
+            b: layer.bs.as_ref().map(Tensor::shallow_clone),
+        }
+    }
+
+    /// `next ∘ self`.
+    pub fn then(&self, next: &nn::Linear) -> Affine {
+        let b = self.b.as_ref().map(|b| next.ws.mv(b));
+        let b = match (b, &next.bs) {
+            (Some(b), Some(nb)) => Some(b + nb),
+            (Some(b), None) => Some(b),
+            (None, nb) => nb.as_ref().map(Tensor::shallow_clone),
+        };
+        Affine {
+            w: next.ws.mm(&self.w),
+            b,
+        }
+    }
+
+    /// `self` then a linear `stack`.
+    pub fn then_stack(&self, stack: &LinearStack) -> Affine {
+        stack.layers.iter().fold(
+            Affine {
+                w: self.w.shallow_clone(),
+                b: self.b.as_ref().map(Tensor::shallow_clone),
+            },
+            |map, layer| map.then(layer),
+        )
+    }
+
+    /// Maps of one input side by side: their outputs concatenated.
+    pub fn concat(maps: &[Affine]) -> Affine {
+        let ws: Vec<&Tensor> = maps.iter().map(|m| &m.w).collect();
+        let b = maps.iter().any(|m| m.b.is_some()).then(|| {
+            let bs: Vec<Tensor> = maps
+                .iter()
+                .map(|m| {
+                    m.b.as_ref().map_or_else(
+                        || Tensor::zeros([m.w.size()[0]], (m.w.kind(), m.w.device())),
+                        Tensor::shallow_clone,
+                    )
+                })
+                .collect();
+            Tensor::cat(&bs, 0)
+        });
+        Affine {
+            w: Tensor::cat(&ws, 0),
+            b,
+        }
+    }
+
+    /// Applies the map to `x [.., in]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        x.linear(&self.w, self.b.as_ref())
+    }
+}
+
 /// Features after SimpleVision's convolution: 8 channels × 3 × 3.
 const CONV_FEATURES: i64 = 72;
 

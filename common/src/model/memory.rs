@@ -12,7 +12,7 @@ use tch::nn::{self, Init, Module};
 use tch::{Kind, Tensor};
 
 use super::config::{MemoryConfig, ModelConfig, OBS_DIM};
-use super::layers::{linear, linear_no_bias, LinearStack, RunningNorm};
+use super::layers::{linear, linear_no_bias, Affine, LinearStack, RunningNorm};
 
 /// Per-env memory state. Slot `i` of an env holds what it wrote at step `i`
 /// of the current episode; `len` counts the filled slots.
@@ -240,6 +240,25 @@ fn key_input(state: &nn::Linear, obs: &Tensor, belief: &Tensor) -> Tensor {
     Tensor::cat(&[state.forward(obs), belief.shallow_clone()], 1)
 }
 
+/// The memory's chains of linear layers without activations between them,
+/// each composed into one affine map: a live memory step (and acting) pays
+/// one `linear` per chain instead of one per layer, and the second pass of a
+/// recompute one per step for the combining query instead of three.
+#[derive(Debug)]
+pub struct MemoryMaps {
+    /// The controller's flattened state → the combining attention's query
+    /// (`query1`, `query2`, `q`).
+    query: Affine,
+    /// The episodic heads' readout `[.., heads·V]` → the token's key ‖ value,
+    /// each already through the combining attention's `k` or `v`.
+    epi_tokens: Affine,
+    /// The de-normalised Hebbian readout `[.., V]` → the token's key ‖ value.
+    hebb_tokens: Affine,
+    /// A controller output → the episodic value ‖ the Hebbian value (before
+    /// the latter's final ReLU).
+    values: Affine,
+}
+
 /// The memory module: its three parts and the sizes they share.
 #[derive(Debug)]
 pub struct Memory {
@@ -357,6 +376,7 @@ impl Memory {
     /// `controller [N, U·H]`, as query. Adds the episodic attention to the reference counters.
     pub fn read(
         &self,
+        maps: &MemoryMaps,
         state: &mut MemoryState,
         q: &MemoryQueries,
         controller: &Tensor,
@@ -371,11 +391,9 @@ impl Memory {
         // Unfilled slots get exactly 0; an empty memory gives all zeros.
         let attention = scores.softmax(2, Kind::Float) * &filled;
         let heads = attention.bmm(values).reshape([n, -1]);
-        let epi = self.episodic.aggregate.forward(&heads);
-        let (epi_k, epi_v) = (
-            self.episodic.read_key.forward(&epi),
-            self.episodic.read_value.forward(&epi),
-        );
+        // Each token already projected to the combining attention's keys and
+        // values (aggregate, read-out and projection composed).
+        let epi = maps.epi_tokens.forward(&heads).chunk(2, 1);
         let referenced = attention.mean_dim(1, false, Kind::Float).detach();
         if in_place {
             let _ = state.refs.g_add_(&referenced);
@@ -383,21 +401,23 @@ impl Memory {
             state.refs = &state.refs + referenced;
         }
 
-        let mut tokens_k = vec![epi_k];
-        let mut tokens_v = vec![epi_v];
+        let mut tokens_k = vec![epi[0].shallow_clone()];
+        let mut tokens_v = vec![epi[1].shallow_clone()];
         if self.cfg.hebbian {
             let raw = q.hebb_query.unsqueeze(1).bmm(&state.hebb).squeeze_dim(1);
-            let agg = self
-                .hebbian
-                .aggregate
-                .forward(&self.hebbian.value_norm.denormalize(&raw));
             let written = state.hebb_written.unsqueeze(1);
-            tokens_k.push(self.hebbian.read_key.forward(&agg) * &written);
-            tokens_v.push(self.hebbian.read_value.forward(&agg) * &written);
+            let hebb = (maps
+                .hebb_tokens
+                .forward(&self.hebbian.value_norm.denormalize(&raw))
+                * written)
+                .chunk(2, 1);
+            tokens_k.push(hebb[0].shallow_clone());
+            tokens_v.push(hebb[1].shallow_clone());
         }
-        let keys = Tensor::stack(&tokens_k, 1); // [N, S, V]
-        let values = Tensor::stack(&tokens_v, 1);
-        let (combined, token_attention) = self.combine_readouts(controller, &keys, &values);
+        let keys = self.split_heads(&Tensor::stack(&tokens_k, 1)); // [N, heads, S, d]
+        let values = self.split_heads(&Tensor::stack(&tokens_v, 1));
+        let (combined, token_attention) =
+            self.combine_projected(&maps.query.forward(controller), &keys, &values);
         MemoryRead {
             combined,
             attention,
@@ -405,27 +425,16 @@ impl Memory {
         }
     }
 
-    /// The combined readout m_t: the controller's previous state, flattened
-    /// `controller [N, U·H]`, queries the readout tokens `[N, S, V]`. Also
-    /// returns the attention on each token `[N, heads, 1, S]`.
-    pub fn combine_readouts(
-        &self,
-        controller: &Tensor,
-        keys: &Tensor,
-        values: &Tensor,
-    ) -> (Tensor, Tensor) {
-        let (k, v) = self.combine_heads(keys, values);
-        self.combine_projected(&self.combine_query(controller), &k, &v)
-    }
-
     /// Episodic readout tokens of every step of a sequence at once: each
     /// step's queries attend over the earlier steps of its own episode (what
     /// the step-by-step memory would hold), given every step's write key and
     /// encoded value. `episode [N, T]` holds episode ids. Returns `(key,
-    /// value)` tokens `[T·N, V]` (time-major rows). Exact only for a
+    /// value)` tokens `[T·N, V]` (time-major rows), already through the
+    /// combining attention's key and value maps. Exact only for a
     /// sequence that starts at a task start (empty memory).
     pub fn episodic_tokens(
         &self,
+        maps: &MemoryMaps,
         q: &MemoryQueries,
         values: &Tensor,
         episode: &Tensor,
@@ -475,11 +484,8 @@ impl Memory {
         let heads_out = Tensor::cat(&outs, 1)
             .transpose(0, 1)
             .reshape([t_len * n, heads * v]);
-        let epi = self.episodic.aggregate.forward(&heads_out);
-        (
-            self.episodic.read_key.forward(&epi),
-            self.episodic.read_value.forward(&epi),
-        )
+        let tokens = maps.epi_tokens.forward(&heads_out).chunk(2, 1);
+        (tokens[0].shallow_clone(), tokens[1].shallow_clone())
     }
 
     /// Hebbian readout tokens of every step at once. Each env's Hebbian
@@ -487,7 +493,7 @@ impl Memory {
     /// consolidation of the listed steps, or a task reset), and every step
     /// reads the matrix in force at its start. `hebb_values [T·N, V]` are
     /// the encoded values of every step. Returns `(key, value)` tokens
-    /// `[T·N, V]`.
+    /// `[T·N, V]`, already through the combining attention's maps.
     ///
     /// The events are replayed by rank, not by step: round j applies every
     /// env's j-th event at once, so a batch pays a few rounds (an env has
@@ -497,6 +503,7 @@ impl Memory {
     /// is 0 and its keep factor 1), as it did in the step-by-step replay.
     pub fn hebbian_tokens(
         &self,
+        maps: &MemoryMaps,
         q: &MemoryQueries,
         hebb_values: &Tensor,
         events: &[HebbianEvent],
@@ -559,24 +566,24 @@ impl Memory {
             .sum_dim_intlist(0, false, Kind::Float) // [N, T]
             .transpose(0, 1)
             .reshape([t_len * n, 1]);
-        let agg = self
-            .hebbian
-            .aggregate
-            .forward(&self.hebbian.value_norm.denormalize(&raw));
-        (
-            self.hebbian.read_key.forward(&agg) * &written,
-            self.hebbian.read_value.forward(&agg) * &written,
-        )
+        let tokens = (maps
+            .hebb_tokens
+            .forward(&self.hebbian.value_norm.denormalize(&raw))
+            * written)
+            .chunk(2, 1);
+        (tokens[0].shallow_clone(), tokens[1].shallow_clone())
     }
 
     /// The episodic and Hebbian value encodings of controller outputs
     /// `[M, V]` (detached: values never train the controller).
-    pub fn encode_values(&self, o3: &Tensor) -> (Tensor, Tensor) {
-        let o3 = o3.detach();
-        (
-            self.episodic.value.forward(&o3),
-            self.hebbian.value.forward(&o3),
-        )
+    pub fn encode_values(&self, maps: &MemoryMaps, o3: &Tensor) -> (Tensor, Tensor) {
+        let values = maps.values.forward(&o3.detach()).chunk(2, 1);
+        let hebb = if self.hebbian.value.ends_in_relu() {
+            values[1].relu()
+        } else {
+            values[1].shallow_clone()
+        };
+        (values[0].shallow_clone(), hebb)
     }
 
     /// The raw (unnormalised) Hebbian write keys and values of `(obs [M, 148],
@@ -608,54 +615,69 @@ impl Memory {
         self.cfg.hebbian
     }
 
-    /// The combining attention's per-head keys and values of readout tokens
-    /// `[.., S, V]`: `[.., heads, S, d]` each. They depend on the tokens
-    /// alone, so a pass with precomputed tokens projects every step at once.
-    pub fn combine_heads(&self, keys: &Tensor, values: &Tensor) -> (Tensor, Tensor) {
+    /// Readout tokens `[.., S, V]` (already projected by the combining
+    /// attention's key or value map, [`MemoryMaps`]) split into heads:
+    /// `[.., heads, S, d]`.
+    pub fn split_heads(&self, tokens: &Tensor) -> Tensor {
         let heads = self.cfg.combine_heads;
         let d = self.value_size / heads;
-        let split = |x: Tensor| {
-            let mut shape = x.size();
-            let s = shape.len();
-            shape[s - 1] = heads;
-            shape.push(d);
-            x.reshape(shape.as_slice()).transpose(-3, -2)
-        };
-        (
-            split(self.combine.k.forward(keys)),
-            split(self.combine.v.forward(values)),
-        )
+        let mut shape = tokens.size();
+        let s = shape.len();
+        shape[s - 1] = heads;
+        shape.push(d);
+        tokens.reshape(shape.as_slice()).transpose(-3, -2)
     }
 
     /// The combined readout of the controller's previous state, flattened
     /// `controller [N, U·H]`, over per-head token keys and values
-    /// `[N, heads, S, d]` from [`Memory::combine_heads`].
+    /// `[N, heads, S, d]` from [`Memory::split_heads`].
     pub fn combine_readouts_projected(
         &self,
+        maps: &MemoryMaps,
         controller: &Tensor,
         keys: &Tensor,
         values: &Tensor,
     ) -> Tensor {
-        self.combine_projected(&self.combine_query(controller), keys, values)
+        self.combine_projected(&maps.query.forward(controller), keys, values)
             .0
     }
 
-    /// The combining attention's query `[N, V]` from the controller's
-    /// previous state, flattened `[N, U·H]`.
-    fn combine_query(&self, controller: &Tensor) -> Tensor {
-        self.combine
-            .query2
-            .forward(&self.combine.query1.forward(controller))
+    /// The affine chains of the read, the combination and the write, each
+    /// composed into one map (see [`MemoryMaps`]). Build once per forward
+    /// call or weight version: the maps hold products of the weights.
+    pub fn maps(&self) -> MemoryMaps {
+        let c = &self.combine;
+        let tokens = |aggregate: &nn::Linear, read_key: &LinearStack, read_value: &LinearStack| {
+            let agg = Affine::of(aggregate);
+            Affine::concat(&[
+                agg.then_stack(read_key).then(&c.k),
+                agg.then_stack(read_value).then(&c.v),
+            ])
+        };
+        MemoryMaps {
+            query: Affine::of(&c.query1).then(&c.query2).then(&c.q),
+            epi_tokens: tokens(
+                &self.episodic.aggregate,
+                &self.episodic.read_key,
+                &self.episodic.read_value,
+            ),
+            hebb_tokens: tokens(
+                &self.hebbian.aggregate,
+                &self.hebbian.read_key,
+                &self.hebbian.read_value,
+            ),
+            values: Affine::concat(&[self.episodic.value.affine(), self.hebbian.value.affine()]),
+        }
     }
 
-    /// Multi-head attention of one query `[N, V]` over per-head token keys
+    /// Multi-head attention of one projected query `[N, V]` over per-head token keys
     /// and values `[N, heads, S, d]`: the output and the attention
     /// `[N, heads, 1, S]`.
     fn combine_projected(&self, query: &Tensor, k: &Tensor, v: &Tensor) -> (Tensor, Tensor) {
         let n = query.size()[0];
         let heads = self.cfg.combine_heads;
         let d = self.value_size / heads;
-        let q = self.combine.q.forward(query).reshape([n, heads, 1, d]);
+        let q = query.reshape([n, heads, 1, d]);
         let att =
             (q.matmul(&k.transpose(2, 3)) * (1.0 / (d as f64).sqrt())).softmax(3, Kind::Float);
         let out = self
@@ -675,16 +697,15 @@ impl Memory {
     /// Returns the encoded episodic value written `[N, V]`.
     pub fn write(
         &self,
+        maps: &MemoryMaps,
         state: &mut MemoryState,
         q: &MemoryQueries,
         o3: &Tensor,
         in_place: bool,
     ) -> Tensor {
-        let o3 = o3.detach();
-        let epi_value = self.episodic.value.forward(&o3);
-        let hebb_value = self.hebbian.value.forward(&o3);
+        let (epi_value, hebb_value) = self.encode_values(maps, o3);
         let cap = self.cfg.capacity;
-        let n = o3.size()[0];
+        let n = epi_value.size()[0];
         // Slot `len` of each env; a full memory drops the entry (adds zero).
         let room = state.len.lt(cap as f64).to_kind(Kind::Float).unsqueeze(1);
         let entries = [
@@ -694,7 +715,7 @@ impl Memory {
             (&mut state.hebb_values, hebb_value * &room),
         ];
         if in_place {
-            let rows = Tensor::arange(n, (Kind::Int64, o3.device()));
+            let rows = Tensor::arange(n, (Kind::Int64, epi_value.device()));
             let cols = state.len.clamp_max((cap - 1) as f64).to_kind(Kind::Int64);
             let index = [Some(rows), Some(cols)];
             for (dst, entry) in entries {
@@ -703,7 +724,7 @@ impl Memory {
         } else {
             // Out of place, keeping the graph: a one-hot blend is far cheaper
             // under autograd than `index_put` on CPU.
-            let slot = Tensor::arange(cap, (Kind::Float, o3.device()))
+            let slot = Tensor::arange(cap, (Kind::Float, epi_value.device()))
                 .unsqueeze(0)
                 .eq_tensor(&state.len.unsqueeze(1))
                 .to_kind(Kind::Float)

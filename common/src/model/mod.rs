@@ -322,6 +322,7 @@ impl Model {
             fused: (!levels.is_empty()).then(|| FusedLevels::new(&levels, n, device)),
             sar: SarBank::new(parts),
             controller,
+            memory: self.memory.as_ref().map(Memory::maps),
         }
     }
 
@@ -510,6 +511,7 @@ impl Model {
         let queries = self.memory.as_ref().map(|mem| mem.queries(obs, belief));
         let cx = StepContext {
             fused,
+            maps: prep.memory.as_ref(),
             controller,
             x_kv: &Tensor::stack(&x_kv, 0),
             read_w: ckv.read_w.as_ref(),
@@ -543,7 +545,9 @@ impl Model {
                     };
                     self.levels_loop(&cx, &h0, LoopMemory::Live(live))
                 });
-                let tokens = self.memory_tokens(mem, q, &first, &inputs.episode_start, t_len, n);
+                let maps = prep.memory.as_ref().expect("maps of a model with a memory");
+                let tokens =
+                    self.memory_tokens((mem, maps), q, &first, &inputs.episode_start, t_len, n);
                 let second = self.levels_loop(&cx, &h0, LoopMemory::Tokens(tokens));
                 LevelsPass {
                     h: first.h.shallow_clone(),
@@ -643,9 +647,10 @@ impl Model {
         let mut events = Vec::new();
         let mut hebb_attention = Vec::new();
         let mut consolidations = Vec::new();
+        let mem = self.memory.as_ref().zip(cx.maps);
         let (mem, q_steps, mut mem_state, in_place, record, diagnose, tokens) = match memory {
             LoopMemory::Live(live) => (
-                self.memory.as_ref(),
+                mem,
                 Some(live.queries.split_steps(n)),
                 live.state,
                 live.in_place,
@@ -653,15 +658,7 @@ impl Model {
                 live.diagnose,
                 None,
             ),
-            LoopMemory::Tokens(tokens) => (
-                self.memory.as_ref(),
-                None,
-                None,
-                false,
-                false,
-                false,
-                Some(tokens),
-            ),
+            LoopMemory::Tokens(tokens) => (mem, None, None, false, false, false, Some(tokens)),
             LoopMemory::None => (None, None, None, false, false, false, None),
         };
         for ti in 0..t_len {
@@ -671,7 +668,7 @@ impl Model {
             }
             let h3 = flat_controller(&h);
             let read = match (mem, mem_state.as_mut(), q_steps.as_ref(), tokens.as_ref()) {
-                (Some(mem), Some(ms), Some(q), _) => {
+                (Some((mem, maps)), Some(ms), Some(q), _) => {
                     if cx.epi_flags[ti] {
                         let ending = cx.epi_end.get(t);
                         let consolidated = mem.consolidate(ms, &ending);
@@ -706,7 +703,7 @@ impl Model {
                         }
                         ms.reset_task(&cx.keep_task.get(t));
                     }
-                    let r = mem.read(ms, &q[ti], &h3, in_place);
+                    let r = mem.read(maps, ms, &q[ti], &h3, in_place);
                     if diagnose && mem.hebbian_enabled() {
                         // [N, heads, 1, S] → mean weight on the Hebbian token [N].
                         hebb_attention.push(r.token_attention.select(3, 1).mean_dim(
@@ -717,8 +714,8 @@ impl Model {
                     }
                     Some(r.combined)
                 }
-                (Some(mem), _, _, Some(tok)) => {
-                    Some(mem.combine_readouts_projected(&h3, &tok.keys[ti], &tok.values[ti]))
+                (Some((mem, maps)), _, _, Some(tok)) => {
+                    Some(mem.combine_readouts_projected(maps, &h3, &tok.keys[ti], &tok.values[ti]))
                 }
                 _ => None,
             };
@@ -732,10 +729,12 @@ impl Model {
                 reads.push(m);
             }
             h = fused.step(&x_t, &h).hidden;
-            if let (Some(mem), Some(ms), Some(q)) = (mem, mem_state.as_mut(), q_steps.as_ref()) {
+            if let (Some((mem, maps)), Some(ms), Some(q)) =
+                (mem, mem_state.as_mut(), q_steps.as_ref())
+            {
                 // The write needs this step's o3 now.
                 let o3 = cx.controller.output(&flat_controller(&h));
-                written.push(mem.write(ms, &q[ti], &o3, in_place));
+                written.push(mem.write(maps, ms, &q[ti], &o3, in_place));
                 outs.push(o3);
             }
             after.push(h.shallow_clone());
@@ -784,7 +783,7 @@ impl Model {
     /// calls from the first pass's (detached) controller outputs.
     fn memory_tokens(
         &self,
-        mem: &Memory,
+        (mem, maps): (&Memory, &memory::MemoryMaps),
         q: &memory::MemoryQueries,
         first: &LevelsPass,
         episode_start: &Tensor,
@@ -792,11 +791,11 @@ impl Model {
         n: i64,
     ) -> ReadoutTokens {
         let o3_fixed = Tensor::cat(&first.controller_outs, 0); // [T·N, V]
-        let (epi_values, hebb_values) = mem.encode_values(&o3_fixed);
+        let (epi_values, hebb_values) = mem.encode_values(maps, &o3_fixed);
         let episode = episode_start.cumsum(0, Kind::Float).transpose(0, 1); // [N, T]
-        let (ek, ev) = mem.episodic_tokens(q, &epi_values, &episode, t_len, n);
+        let (ek, ev) = mem.episodic_tokens(maps, q, &epi_values, &episode, t_len, n);
         let (keys, values) = if mem.hebbian_enabled() {
-            let (hk, hv) = mem.hebbian_tokens(q, &hebb_values, &first.events, t_len, n);
+            let (hk, hv) = mem.hebbian_tokens(maps, q, &hebb_values, &first.events, t_len, n);
             let steps = |a: &Tensor, b: &Tensor| {
                 Tensor::stack(&[a.reshape([t_len, n, -1]), b.reshape([t_len, n, -1])], 2)
             };
@@ -804,9 +803,9 @@ impl Model {
         } else {
             (ek.reshape([t_len, n, 1, -1]), ev.reshape([t_len, n, 1, -1]))
         };
-        // [T, N, heads, S, d]: the combining attention's keys and values of
-        // every step in two calls instead of two per step.
-        let (keys, values) = mem.combine_heads(&keys, &values);
+        // [T, N, heads, S, d]: the tokens come projected by the combining
+        // attention's key and value maps (`MemoryMaps`).
+        let (keys, values) = (mem.split_heads(&keys), mem.split_heads(&values));
         ReadoutTokens {
             keys: keys.unbind(0),
             values: values.unbind(0),
@@ -891,6 +890,7 @@ pub struct Prepared<'m> {
     sar: SarBank<'m>,
     fused: Option<FusedLevels>,
     controller: Option<ControllerKv>,
+    memory: Option<memory::MemoryMaps>,
 }
 
 /// The controller's key/value map split into its base-input part and its
@@ -906,6 +906,8 @@ struct ControllerKv {
 /// What the levels loop needs besides the memory.
 struct StepContext<'a> {
     fused: &'a FusedLevels,
+    /// The memory's composed maps (with a memory).
+    maps: Option<&'a memory::MemoryMaps>,
     controller: &'a BrimLevel,
     /// `[L, T·N, key + value]` bottom-up candidates of every level (the
     /// controller's without its memory readout part).

@@ -166,9 +166,24 @@ pub fn reconstruction_backward(
     chunk: usize,
 ) -> (ElboTerms, Option<Tensor>) {
     let p = pairs.rows.size()[0];
-    let leaf = data.latent.detach().set_requires_grad(true);
+    let leaf = |x: &Tensor| x.detach().set_requires_grad(true);
+    let latent = leaf(data.latent);
+    // Each frame's embedded state, next state and action, once: the pairs
+    // gather them (a task's 24 × 24 pairs at 3 horizons read each of its
+    // frames ~5 times, and the reward and action decoders both embedded
+    // each read), and their gradients come back like the latent's.
+    let embedded = FrameEmbeddings {
+        obs: dec.embed_states(data.obs),
+        next_obs: dec.embed_states(data.next_obs),
+        actions: dec.embed_actions(data.actions),
+    };
+    let leaves = FrameEmbeddings {
+        obs: leaf(&embedded.obs),
+        next_obs: leaf(&embedded.next_obs),
+        actions: leaf(&embedded.actions),
+    };
     let chunk_data = ElboData {
-        latent: &leaf,
+        latent: &latent,
         ..*data
     };
     let zero = || Tensor::zeros([], (Kind::Float, data.latent.device()));
@@ -181,7 +196,14 @@ pub fn reconstruction_backward(
     let mut start = 0;
     while start < p {
         let len = step.min(p - start);
-        let part = reconstruction_over(dec, &chunk_data, &pairs.narrow(start, len), discount, p);
+        let part = reconstruction_over(
+            dec,
+            &chunk_data,
+            &leaves,
+            &pairs.narrow(start, len),
+            discount,
+            p,
+        );
         let loss = &part.state * scale[0] + &part.reward * scale[1] + &part.action * scale[2];
         if loss.requires_grad() {
             loss.backward();
@@ -193,8 +215,31 @@ pub fn reconstruction_backward(
         });
         start += len;
     }
-    let grad = leaf.grad();
+    let into_embeddings: Vec<Tensor> = [
+        (&embedded.obs, &leaves.obs),
+        (&embedded.next_obs, &leaves.next_obs),
+        (&embedded.actions, &leaves.actions),
+    ]
+    .into_iter()
+    .filter_map(|(e, l)| {
+        let g = l.grad();
+        (g.defined() && e.requires_grad()).then(|| (e * g).sum(Kind::Float))
+    })
+    .collect();
+    if !into_embeddings.is_empty() {
+        Tensor::stack(&into_embeddings, 0)
+            .sum(Kind::Float)
+            .backward();
+    }
+    let grad = latent.grad();
     (sums, grad.defined().then_some(grad))
+}
+
+/// The decoders' shared embeddings of every frame `[T·B, …]`.
+struct FrameEmbeddings {
+    obs: Tensor,
+    next_obs: Tensor,
+    actions: Tensor,
 }
 
 /// The terms over `pairs` as sums divided by `denominator` pairs (all of
@@ -202,6 +247,7 @@ pub fn reconstruction_backward(
 fn reconstruction_over(
     dec: &Decoders,
     data: &ElboData,
+    emb: &FrameEmbeddings,
     pairs: &DecodePairs,
     discount: f64,
     denominator: i64,
@@ -212,19 +258,21 @@ fn reconstruction_over(
     let flat_rows = pairs.rows.reshape([-1]);
     let gather = |x: &Tensor| x.index_select(0, &flat_rows);
     let actions = gather(data.actions).reshape([p, h]);
-    let next = gather(data.next_obs).reshape([p, h, -1]);
-    let s_j = data.obs.index_select(0, &pairs.rows.select(1, 0));
+    let e_actions = gather(&emb.actions).reshape([p, h, -1]);
+    let e_next = gather(&emb.next_obs).reshape([p, h, -1]);
+    let e_s_j = emb.obs.index_select(0, &pairs.rows.select(1, 0));
     let weights = horizon_weights(h, discount, &m) * &pairs.valid; // [P, H]
     let mut terms = ElboTerms {
         state: Tensor::zeros([], (Kind::Float, m.device())),
         reward: Tensor::zeros([], (Kind::Float, m.device())),
         action: Tensor::zeros([], (Kind::Float, m.device())),
     };
-    if let Some(pred) = dec.predict_states(&m, &s_j, &actions) {
+    if let Some(pred) = dec.predict_states_embedded(&m, &e_s_j, &e_actions) {
+        let next = gather(data.next_obs).reshape([p, h, -1]);
         let err = (pred - &next).square().mean_dim(2, false, Kind::Float); // [P, H]
         terms.state = (err * &weights).sum(Kind::Float) / denominator as f64;
     }
-    if let Some(logits) = dec.predict_rewards(&m, &next, &actions) {
+    if let Some(logits) = dec.predict_rewards_embedded(&m, &e_next, &e_actions) {
         let success = gather(data.rewards)
             .reshape([p, h])
             .gt(0.0)
@@ -237,8 +285,8 @@ fn reconstruction_over(
         );
         terms.reward = (bce * &weights).sum(Kind::Float) / denominator as f64;
     }
-    let states = Tensor::cat(&[s_j.unsqueeze(1), next.shallow_clone()], 1); // [P, 1 + H, 148]
-    if let Some(logits) = dec.predict_actions(&m, &states) {
+    let states = Tensor::cat(&[e_s_j.unsqueeze(1), e_next], 1); // [P, 1 + H, se]
+    if let Some(logits) = dec.predict_actions_embedded(&m, &states) {
         let nll = -logits
             .log_softmax(-1, Kind::Float)
             .gather(2, &actions.unsqueeze(2), false)
