@@ -71,9 +71,7 @@ impl LinearStack {
             out
         }
     }
-}
 
-impl LinearStack {
     /// Whether the stack ends in a ReLU (which [`LinearStack::affine`] leaves out).
     pub fn ends_in_relu(&self) -> bool {
         self.final_relu
