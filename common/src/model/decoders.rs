@@ -178,25 +178,12 @@ impl Decoders {
             .relu()
     }
 
-    /// Predicted next states `[P, 1 + n, 148]` from the latent `[P, d]`,
-    /// `s_j [P, 148]` and actions `a_j.. [P, 1 + n]` (int64).
+    /// Predicted next states `[P, 1 + n, 148]` from the latent `[P, d]`, the
+    /// embedded `s_j [P, se]` and embedded actions `a_j.. [P, 1 + n, ae]`
+    /// ([`Decoders::embed_states`], [`Decoders::embed_actions`]). The ELBO
+    /// embeds each frame once and gathers the embeddings per pair (a pair's
+    /// rows repeat across pairs).
     pub fn predict_states(
-        &self,
-        latent: &Tensor,
-        s_j: &Tensor,
-        actions: &Tensor,
-    ) -> Option<Tensor> {
-        self.predict_states_embedded(
-            latent,
-            &self.embed_states(s_j),
-            &self.embed_actions(actions),
-        )
-    }
-
-    /// [`Decoders::predict_states`] from embedded inputs: `s_j [P, se]`,
-    /// actions `[P, 1 + n, ae]`. The ELBO embeds each frame once and gathers
-    /// the embeddings per pair (a pair's rows repeat across pairs).
-    pub fn predict_states_embedded(
         &self,
         latent: &Tensor,
         s_j: &Tensor,
@@ -208,24 +195,10 @@ impl Decoders {
         Some(body.forward(&x, &a[1..body.horizons()]))
     }
 
-    /// Success logits `[P, 1 + n]` of r_{j+1}.. from the latent, the next
-    /// states `s_{j+1}.. [P, 1 + n, 148]` and actions `a_j.. [P, 1 + n]`.
+    /// Success logits `[P, 1 + n]` of r_{j+1}.. from the latent, the embedded
+    /// next states `s_{j+1}.. [P, 1 + n, se]` and embedded actions
+    /// `a_j.. [P, 1 + n, ae]`.
     pub fn predict_rewards(
-        &self,
-        latent: &Tensor,
-        next_states: &Tensor,
-        actions: &Tensor,
-    ) -> Option<Tensor> {
-        self.predict_rewards_embedded(
-            latent,
-            &self.embed_states(next_states),
-            &self.embed_actions(actions),
-        )
-    }
-
-    /// [`Decoders::predict_rewards`] from embedded next states
-    /// `[P, 1 + n, se]` and actions `[P, 1 + n, ae]`.
-    pub fn predict_rewards_embedded(
         &self,
         latent: &Tensor,
         next_states: &Tensor,
@@ -237,14 +210,9 @@ impl Decoders {
         Some(body.forward(&x, &steps[1..body.horizons()]).squeeze_dim(2))
     }
 
-    /// Action logits `[P, 1 + n, 7]` of a_j.. from the latent and the states
-    /// `s_j, s_{j+1}, … [P, 2 + n, 148]` (inverse dynamics).
+    /// Action logits `[P, 1 + n, 7]` of a_j.. from the latent and the embedded
+    /// states `s_j, s_{j+1}, … [P, 2 + n, se]` (inverse dynamics).
     pub fn predict_actions(&self, latent: &Tensor, states: &Tensor) -> Option<Tensor> {
-        self.predict_actions_embedded(latent, &self.embed_states(states))
-    }
-
-    /// [`Decoders::predict_actions`] from embedded states `[P, 2 + n, se]`.
-    pub fn predict_actions_embedded(&self, latent: &Tensor, states: &Tensor) -> Option<Tensor> {
         let body = self.action.as_ref()?;
         let s = states.unbind(1);
         let x = Tensor::cat(&[latent, &s[0], &s[1]], 1);
@@ -316,11 +284,13 @@ mod tests {
         let states = Tensor::rand([m, 1 + h, OBS_DIM], (Kind::Float, Device::Cpu));
         let actions = Tensor::randint(7, [m, h], (Kind::Int64, Device::Cpu));
         let (s_j, next) = (states.select(1, 0), states.narrow(1, 1, h));
-        let full_states = dec.predict_states(&latent, &s_j, &actions).expect("state");
-        let full_rewards = dec
-            .predict_rewards(&latent, &next, &actions)
-            .expect("reward");
-        let full_actions = dec.predict_actions(&latent, &states).expect("action");
+        let (e_s, e_a) = (dec.embed_states(&states), dec.embed_actions(&actions));
+        let e_next = e_s.narrow(1, 1, h);
+        let full_states = dec
+            .predict_states(&latent, &e_s.select(1, 0), &e_a)
+            .expect("state");
+        let full_rewards = dec.predict_rewards(&latent, &e_next, &e_a).expect("reward");
+        let full_actions = dec.predict_actions(&latent, &e_s).expect("action");
         let (one_s, one_r, one_a) = dec.one_step_predictions(
             &latent,
             &dec.embed_states(&s_j),
@@ -343,7 +313,9 @@ mod tests {
             ],
             1,
         );
-        let moved = dec.predict_states(&latent, &s_j, &other).expect("state");
+        let moved = dec
+            .predict_states(&latent, &e_s.select(1, 0), &dec.embed_actions(&other))
+            .expect("state");
         close(&moved.narrow(1, 0, h - 1), &full_states.narrow(1, 0, h - 1));
         let last = (moved.select(1, h - 1) - full_states.select(1, h - 1))
             .abs()
@@ -370,7 +342,11 @@ mod tests {
             let pred = dec.predict_values(&o2, &s, &a).expect("value decoder");
             assert_eq!(pred.size(), [p, 1 + value], "{preset}");
             let states = dec
-                .predict_states(&Tensor::zeros([p, 16], (Kind::Float, Device::Cpu)), &s, &a)
+                .predict_states(
+                    &Tensor::zeros([p, 16], (Kind::Float, Device::Cpu)),
+                    &dec.embed_states(&s),
+                    &dec.embed_actions(&a),
+                )
                 .expect("state decoder");
             assert_eq!(states.size()[1], 1 + elbo, "{preset}");
         }

@@ -80,11 +80,7 @@ impl LinearStack {
     /// The stack as one affine map (it has no activation between layers;
     /// a final ReLU, if any, is the caller's to apply).
     pub fn affine(&self) -> Affine {
-        let mut map = Affine::of(&self.layers[0]);
-        for layer in &self.layers[1..] {
-            map = map.then(layer);
-        }
-        map
+        Affine::of(&self.layers[0]).then_layers(&self.layers[1..])
     }
 }
 
@@ -125,13 +121,16 @@ impl Affine {
 
     /// `self` then a linear `stack`.
     pub fn then_stack(&self, stack: &LinearStack) -> Affine {
-        stack.layers.iter().fold(
-            Affine {
-                w: self.w.shallow_clone(),
-                b: self.b.as_ref().map(Tensor::shallow_clone),
-            },
-            |map, layer| map.then(layer),
-        )
+        self.then_layers(&stack.layers)
+    }
+
+    /// `self` then each of `layers` in turn.
+    fn then_layers(&self, layers: &[nn::Linear]) -> Affine {
+        let start = Affine {
+            w: self.w.shallow_clone(),
+            b: self.b.as_ref().map(Tensor::shallow_clone),
+        };
+        layers.iter().fold(start, |map, layer| map.then(layer))
     }
 
     /// Maps of one input side by side: their outputs concatenated.

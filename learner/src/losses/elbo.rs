@@ -267,12 +267,12 @@ fn reconstruction_over(
         reward: Tensor::zeros([], (Kind::Float, m.device())),
         action: Tensor::zeros([], (Kind::Float, m.device())),
     };
-    if let Some(pred) = dec.predict_states_embedded(&m, &e_s_j, &e_actions) {
+    if let Some(pred) = dec.predict_states(&m, &e_s_j, &e_actions) {
         let next = gather(data.next_obs).reshape([p, h, -1]);
         let err = (pred - &next).square().mean_dim(2, false, Kind::Float); // [P, H]
         terms.state = (err * &weights).sum(Kind::Float) / denominator as f64;
     }
-    if let Some(logits) = dec.predict_rewards_embedded(&m, &e_next, &e_actions) {
+    if let Some(logits) = dec.predict_rewards(&m, &e_next, &e_actions) {
         let success = gather(data.rewards)
             .reshape([p, h])
             .gt(0.0)
@@ -286,7 +286,7 @@ fn reconstruction_over(
         terms.reward = (bce * &weights).sum(Kind::Float) / denominator as f64;
     }
     let states = Tensor::cat(&[e_s_j.unsqueeze(1), e_next], 1); // [P, 1 + H, se]
-    if let Some(logits) = dec.predict_actions_embedded(&m, &states) {
+    if let Some(logits) = dec.predict_actions(&m, &states) {
         let nll = -logits
             .log_softmax(-1, Kind::Float)
             .gather(2, &actions.unsqueeze(2), false)
