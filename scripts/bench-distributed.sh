@@ -7,6 +7,8 @@
 #   2. actor:   1 actor against `learner --discard` (accepts and drops every
 #               task, so the actor is the bottleneck), frames/s delivered.
 # Usage: scripts/bench-distributed.sh [SECONDS] [NUM_ENVS] [ENV_ID] [VARIANT]
+# UPDATE_THREADS=N (default 1) passes --update-threads N to the training
+# learner (its update split by lanes over N threads).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
@@ -61,8 +63,9 @@ phase() {
     printf '%s\n' "$text" >"$dir/last.metrics"
 }
 
-echo "[bench] $variant on $env_id, 1 actor x $num_envs envs, ${secs}s per phase, $(getconf _NPROCESSORS_ONLN) cores"
-read -r tf ts < <(phase train)
+update_threads=${UPDATE_THREADS:-1}
+echo "[bench] $variant on $env_id, 1 actor x $num_envs envs, ${secs}s per phase, $(getconf _NPROCESSORS_ONLN) cores, $update_threads update thread(s)"
+read -r tf ts < <(phase train --update-threads "$update_threads")
 shares=$(grep '^bimrl_learner_time_share' "$work/train/last.metrics" || true)
 updates=$(value "$(cat "$work/train/last.metrics")" bimrl_updates_total)
 read -r af as < <(phase actor --discard)

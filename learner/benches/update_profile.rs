@@ -7,7 +7,7 @@
 //!     cargo bench -p learner --bench update_profile -- [--variant bimrl]
 //!         [--env MiniGrid-MultiRoom-N4-S5-v1] [--updates 4] [--warmup 1]
 //!         [--tasks-per-update N] [--minibatches N] [--config FILE] [--top-ops 25]
-//!         [--checkpoint RUN_DIR/ckpt-N] [--no-pack]
+//!         [--checkpoint RUN_DIR/ckpt-N] [--no-pack] [--update-threads N]
 //!
 //! Times come from updates run with the op counter off; op counts from one
 //! more update with it on (observing every op slows it; the last line says
@@ -42,6 +42,8 @@ struct Args {
     top_ops: usize,
     checkpoint: Option<std::path::PathBuf>,
     pack: bool,
+    /// `run.update_threads`, over the config's (a checkpoint's too).
+    update_threads: Option<usize>,
 }
 
 fn parse_args() -> Result<Args> {
@@ -54,6 +56,7 @@ fn parse_args() -> Result<Args> {
         top_ops: 25,
         checkpoint: None,
         pack: true,
+        update_threads: None,
     };
     let mut sampler = String::new();
     let mut ppo = String::new();
@@ -79,6 +82,12 @@ fn parse_args() -> Result<Args> {
             }
             "--checkpoint" => args.checkpoint = Some(value("--checkpoint")?.into()),
             "--no-pack" => args.pack = false,
+            "--update-threads" => {
+                let n: usize = value("--update-threads")?
+                    .parse()
+                    .context("--update-threads")?;
+                args.update_threads = Some(n);
+            }
             "--config" => {
                 let path = value("--config")?;
                 args.overrides +=
@@ -149,6 +158,11 @@ fn main() -> Result<()> {
             TrainConfig::resolve(&args.variant, Some(&user)).context("config")?
         }
     };
+    let mut cfg = cfg;
+    if let Some(n) = args.update_threads {
+        cfg.run.update_threads = n;
+        cfg.validate().context("--update-threads")?;
+    }
     let spec = lookup(&cfg.run.env_id)?;
     let mut learner = Learner::new(cfg.clone(), Device::Cpu)?;
     learner.pack_tasks = args.pack;
@@ -172,12 +186,13 @@ fn main() -> Result<()> {
     );
     sampler.newness_k = cfg.sampler.newness_k;
     println!(
-        "update profile: {} on {}, {} per update, {} epochs x {} minibatches, 1 thread, {} timed updates, tasks {}",
+        "update profile: {} on {}, {} per update, {} epochs x {} minibatches, {} update thread(s), {} timed updates, tasks {}",
         cfg.run.variant,
         cfg.run.env_id,
         cfg.update_size(),
         cfg.ppo.epochs,
         cfg.ppo.minibatches,
+        cfg.run.update_threads,
         args.updates,
         if args.pack { "packed into lanes" } else { "one per lane" }
     );

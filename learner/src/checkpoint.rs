@@ -361,7 +361,7 @@ pub fn latest_intact(run_dir: &Path) -> Result<Option<PathBuf>, CheckpointError>
 /// The fields whose values differ between a checkpoint's training config
 /// and `now`, as `field = saved (now value)`, leaving out what a resumed run
 /// may change without changing what it trains: the frame budget, the thread
-/// count, the evaluation schedule and the non-finite guard.
+/// counts, the evaluation schedule and the non-finite guard.
 fn training_differences(
     saved: &crate::config::TrainConfig,
     now: &crate::config::TrainConfig,
@@ -388,6 +388,7 @@ fn training_differences(
     let mut saved = saved.clone();
     saved.run.total_frames = now.run.total_frames;
     saved.run.threads = now.run.threads;
+    saved.run.update_threads = now.run.update_threads;
     saved.eval = now.eval.clone();
     saved.guard = now.guard.clone();
     let (Ok(a), Ok(b)) = (toml::Value::try_from(&saved), toml::Value::try_from(now)) else {

@@ -49,6 +49,11 @@ pub struct Args {
     /// Training budget in frames (overrides the config).
     #[arg(long)]
     pub max_frames: Option<u64>,
+    /// Threads each update splits its lanes over (overrides the config's
+    /// `run.update_threads`; the same update, computed in parts). 2 uses
+    /// the second core of a 2-core machine while the learner updates.
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    pub update_threads: Option<usize>,
     /// Port of the Prometheus metrics endpoint.
     #[arg(long)]
     pub metrics_port: Option<u16>,
@@ -261,7 +266,10 @@ pub fn resolve_config(args: &Args) -> Result<TrainConfig> {
     if let Some(frames) = args.max_frames {
         cfg.run.total_frames = frames;
     }
-    if args.env.is_some() || args.max_frames.is_some() {
+    if let Some(threads) = args.update_threads {
+        cfg.run.update_threads = threads;
+    }
+    if args.env.is_some() || args.max_frames.is_some() || args.update_threads.is_some() {
         cfg.validate().context("applying command-line overrides")?;
     }
     Ok(cfg)

@@ -26,6 +26,17 @@ pub struct RunConfig {
     pub episodes_per_task: usize,
     /// libtorch intra-op threads of this process.
     pub threads: i32,
+    /// Threads an update's model passes split the batch's lanes over (1:
+    /// no split). Each thread runs the recurrent loop, forward and backward,
+    /// over its share of the lanes; the update equals the serial one up to
+    /// the order of float sums. Absent in configs written before it existed
+    /// (1).
+    #[serde(default = "one_thread")]
+    pub update_threads: usize,
+}
+
+fn one_thread() -> usize {
+    1
 }
 
 /// Data collection and batching.
@@ -402,6 +413,9 @@ impl TrainConfig {
         }
         if self.run.threads < 1 {
             return Err(bad("run.threads", self.run.threads, "must be at least 1"));
+        }
+        if self.run.update_threads == 0 {
+            return Err(bad("run.update_threads", 0, "must be at least 1"));
         }
         if self.sampler.num_envs == 0 {
             return Err(bad("sampler.num_envs", 0, "must be at least 1"));

@@ -15,8 +15,8 @@ use std::collections::BTreeMap;
 use common::model::decoders::Decoders;
 use common::model::layers::RunningNorm;
 use common::model::{
-    action_log_probs, Agent, ExplorationBonus, RecurrentState, SequenceInputs, SequenceOutput,
-    GROUP_HEBB_META, GROUP_MODEL, GROUP_POLICY, OBS_DIM,
+    action_log_probs, Agent, ExplorationBonus, SequenceOutput, GROUP_HEBB_META, GROUP_MODEL,
+    GROUP_POLICY, OBS_DIM,
 };
 use common::rollout::TaskTrajectory;
 use minigrid::splitmix::SplitMix64;
@@ -31,7 +31,9 @@ use crate::losses::masked_mean;
 use crate::optim::{linear_anneal, step_lr, Adam};
 use crate::profile::Sections;
 
+mod lanes;
 mod terms;
+use lanes::LaneSplit;
 use terms::{Minibatch, WeightedSum};
 
 /// Losses and diagnostics of one update (means over its minibatches).
@@ -83,6 +85,9 @@ pub struct Learner {
     /// the same update as one task per lane, in fewer cells). Off only to
     /// compare the two (the packing test, the profile bench).
     pub pack_tasks: bool,
+    /// One copy of the agent per extra thread of a split update
+    /// (`run.update_threads` − 1; `update::lanes`).
+    replicas: Vec<Agent>,
     device: Device,
 }
 
@@ -170,30 +175,6 @@ fn model_group(name: &str) -> usize {
     }
 }
 
-/// Concatenates per-chunk outputs along time (truncated BPTT).
-fn cat_outputs(parts: Vec<SequenceOutput>) -> SequenceOutput {
-    let cat = |f: &dyn Fn(&SequenceOutput) -> Option<Tensor>| -> Option<Tensor> {
-        let v: Option<Vec<Tensor>> = parts.iter().map(f).collect();
-        v.map(|v| Tensor::cat(&v, 0))
-    };
-    SequenceOutput {
-        logits: cat(&|o| Some(o.logits.shallow_clone())).expect("logits"),
-        values: cat(&|o| Some(o.values.shallow_clone())).expect("values"),
-        encoder_hidden: cat(&|o| Some(o.encoder_hidden.shallow_clone())).expect("hidden"),
-        latent_mean: cat(&|o| o.latent_mean.as_ref().map(Tensor::shallow_clone)),
-        latent_logvar: cat(&|o| o.latent_logvar.as_ref().map(Tensor::shallow_clone)),
-        latent_sample: cat(&|o| o.latent_sample.as_ref().map(Tensor::shallow_clone)),
-        world_model_out: cat(&|o| o.world_model_out.as_ref().map(Tensor::shallow_clone)),
-        value_predictor_out: cat(&|o| o.value_predictor_out.as_ref().map(Tensor::shallow_clone)),
-        controller_out: cat(&|o| o.controller_out.as_ref().map(Tensor::shallow_clone)),
-        memory_read: cat(&|o| o.memory_read.as_ref().map(Tensor::shallow_clone)),
-        // Retrieval reads stay within a chunk's episodes: they are chunk-local.
-        memory_events: None,
-        hebbian_attention: cat(&|o| o.hebbian_attention.as_ref().map(Tensor::shallow_clone)),
-        hebbian_consolidations: None,
-    }
-}
-
 impl Learner {
     /// A learner with freshly initialised weights.
     pub fn new(
@@ -203,6 +184,11 @@ impl Learner {
         let model_cfg = cfg.model_config()?;
         tch::set_num_threads(cfg.run.threads);
         let agent = Agent::new(&model_cfg, device, cfg.run.seed);
+        // Built from the same seed, a replica draws what the agent drew and
+        // leaves libtorch's generator where the agent left it.
+        let replicas = (1..cfg.run.update_threads)
+            .map(|_| Agent::new(&model_cfg, device, cfg.run.seed))
+            .collect();
         let decoders_vs = nn::VarStore::new(device);
         let decoders = Decoders::new(decoders_vs.root() / "decoders", &model_cfg);
         let rnd = match model_cfg.exploration {
@@ -253,6 +239,7 @@ impl Learner {
             return_norm,
             profile: None,
             pack_tasks: true,
+            replicas,
             device,
         };
         learner.apply_schedules();
@@ -325,33 +312,22 @@ impl Learner {
         self.opt_heads.set_lr(0, o.lr_model * frac);
     }
 
-    fn forward(&self, inputs: &SequenceInputs, n: i64) -> SequenceOutput {
-        let model = &self.agent.model;
-        let state = model.initial_state(n, self.device);
+    /// The model's outputs over a batch's lanes from fresh states, in one
+    /// pass (tests compare against it).
+    #[cfg(test)]
+    fn forward(&self, inputs: &common::model::SequenceInputs, n: i64) -> SequenceOutput {
         let tbptt = self.cfg.ppo.tbptt as i64;
-        let t_len = inputs.len();
-        if tbptt == 0 || tbptt >= t_len {
-            return model.forward(inputs, &state).0;
+        lanes::sequence_forward(&self.agent.model, inputs, n, tbptt, self.device)
+    }
+
+    /// How the update's passes split their lanes over threads.
+    fn lanes(&mut self) -> LaneSplit<'_> {
+        LaneSplit {
+            agent: &self.agent,
+            replicas: &mut self.replicas,
+            tbptt: self.cfg.ppo.tbptt as i64,
+            device: self.device,
         }
-        let mut parts = Vec::new();
-        let mut state: RecurrentState = state;
-        let mut start = 0;
-        while start < t_len {
-            let len = tbptt.min(t_len - start);
-            let chunk = SequenceInputs {
-                images: inputs.images.narrow(0, start, len),
-                prev_actions: inputs.prev_actions.narrow(0, start, len),
-                rewards: inputs.rewards.narrow(0, start, len),
-                episode_start: inputs.episode_start.narrow(0, start, len),
-                task_start: inputs.task_start.narrow(0, start, len),
-                latent_noise: inputs.latent_noise.narrow(0, start, len),
-            };
-            let (out, next) = model.forward(&chunk, &state);
-            parts.push(out);
-            state = next.detach();
-            start += len;
-        }
-        cat_outputs(parts)
     }
 
     /// Per-step prediction errors of the one-step decoders `[T·B]` each
@@ -528,7 +504,7 @@ impl Learner {
         let mut stats = UpdateStats::new();
         self.lap("batch");
         // Current-weights pass: critic values, latents for the bonuses.
-        let out0 = tch::no_grad(|| self.forward(&batch.inputs, batch.b));
+        let out0 = self.lanes().forward_no_grad(&batch.inputs, batch.b);
         self.lap("current-weights pass");
         let values0 = tensor_to_per_task(&out0.values, &batch.layout);
         let (prox_log_probs, behaviour_weights) =
@@ -665,7 +641,7 @@ impl Learner {
         // it is computed (in chunks, to bound its memory).
         self.opt.zero_grad();
         self.opt_heads.zero_grad();
-        let out = self.forward(&batch.inputs, b);
+        let (out, lane_graphs) = self.lanes().forward(&batch.inputs, b);
         self.lap(RECOMPUTE_LAPS[epoch.min(RECOMPUTE_LAPS.len() - 1)]);
         let mb = Minibatch {
             batch,
@@ -741,6 +717,9 @@ impl Learner {
         match elbo.and_then(|e| e.encoder_grad) {
             Some(encoder_grad) => (loss + encoder_grad).backward(),
             None => loss.backward(),
+        }
+        if let Some(graphs) = lane_graphs {
+            graphs.backward(&self.agent);
         }
         self.lap("backward");
         if std::mem::take(&mut self.poison_next_grad) {
@@ -1278,6 +1257,9 @@ mod tests {
             "reward/bonus_mean",
             "belief/kl_ep4",
             "clipfrac_lag/0",
+            "memory/hebb_w_max_abs",
+            "memory/hebb_w_norm",
+            "memory/hebb_attention",
         ] {
             let (x, y) = (sa.get(key), sb.get(key));
             assert_eq!(x.is_some(), y.is_some(), "{what}: {key}");
@@ -1327,6 +1309,26 @@ mod tests {
     /// The ELBO's reconstruction differentiated a few pairs at a time (here
     /// 7 of a minibatch's ~48, so the last chunk is short) gives the update
     /// that one chunk gives: chunks bound memory, not the loss.
+    /// One update whose passes are split by lanes over two threads
+    /// (`run.update_threads = 2`: `update::lanes`) changes every weight as
+    /// the serial update does and reports the same losses and memory
+    /// diagnostics: the split moves float sums only. Its first minibatch
+    /// meets weights without a `.grad`, the later ones add to one.
+    #[test]
+    fn an_update_split_over_two_threads_equals_the_serial_update() {
+        for variant in ["bimrl", "varibad-bebold", "rl2"] {
+            let mut serial = Learner::new(n4s5(variant), Device::Cpu).expect("learner");
+            let mut cfg = n4s5(variant);
+            cfg.run.update_threads = 2;
+            let mut split = twin(&serial, cfg);
+            let tasks = uneven_timeouts(&serial);
+            let (a, _) = assert_same_update(variant, &mut split, &mut serial, &tasks, 1e-4);
+            if variant == "bimrl" {
+                assert!(a.contains_key("memory/hebb_w_norm"), "{a:?}");
+            }
+        }
+    }
+
     #[test]
     fn an_update_with_the_elbo_in_chunks_equals_the_update_in_one() {
         for variant in ["bimrl", "varibad"] {

@@ -61,13 +61,15 @@ fn fixture_path() -> PathBuf {
 
 /// A small run with the default config's shape: two epochs of two
 /// minibatches, buffer tasks in the ELBO, every loss on.
-fn config(variant: &str) -> TrainConfig {
-    let text = "[run]\nenv_id = \"MiniGrid-MultiRoom-N4-S5-v1\"\nseed = 11\n\
+fn config(variant: &str, update_threads: usize) -> TrainConfig {
+    let text = format!(
+        "[run]\nenv_id = \"MiniGrid-MultiRoom-N4-S5-v1\"\nseed = 11\nupdate_threads = {update_threads}\n\
                 [sampler]\nnum_envs = 6\ntasks_per_update = 6\n\
                 [ppo]\nminibatches = 2\nepochs = 2\n\
                 [elbo]\nelbo_times = 6\ndecode_times = 6\nbuffer_tasks_per_minibatch = 2\n\
-                [value_prediction]\ntimes = 6\ndecode_times = 6\n[eval]\ntasks = 2\n";
-    TrainConfig::resolve(variant, Some(text)).expect("config")
+                [value_prediction]\ntimes = 6\ndecode_times = 6\n[eval]\ntasks = 2\n"
+    );
+    TrainConfig::resolve(variant, Some(&text)).expect("config")
 }
 
 fn collect(learner: &Learner, first_seed: u64) -> Vec<TaskTrajectory> {
@@ -145,8 +147,8 @@ fn changes(
         .collect()
 }
 
-fn one_update(variant: &str) -> VariantReference {
-    let mut learner = Learner::new(config(variant), Device::Cpu).expect("learner");
+fn one_update(variant: &str, update_threads: usize) -> VariantReference {
+    let mut learner = Learner::new(config(variant, update_threads), Device::Cpu).expect("learner");
     // A first update fills the VAE buffer and moves the normalisers, so the
     // compared update has buffer tasks and non-trivial statistics.
     let warm = collect(&learner, 0);
@@ -174,7 +176,7 @@ fn one_update_equals_the_reference_update_for_every_variant() {
     tch::set_num_threads(1);
     let mut computed = BTreeMap::new();
     for variant in common::model::PRESETS {
-        computed.insert(variant.to_string(), one_update(variant));
+        computed.insert(variant.to_string(), one_update(variant, 1));
     }
     let path = fixture_path();
     if std::env::var_os("BIMRL_WRITE_UPDATE_REFERENCE").is_some() {
@@ -197,39 +199,14 @@ fn one_update_equals_the_reference_update_for_every_variant() {
         let got = computed
             .get(variant)
             .unwrap_or_else(|| panic!("variant {variant} of the reference is no longer a preset"));
-        for (k, &w) in &want.stats {
-            match got.stats.get(k) {
-                Some(&g) if (g - w).abs() <= STATS_REL_TOL * w.abs() + 1e-9 => {}
-                other => failures.push(format!("{variant} stat {k}: {other:?} vs {w}")),
-            }
-        }
-        let largest = want.changes.values().map(|c| c.norm).fold(0.0, f64::max);
-        let floor = FLOOR_OF_LARGEST * largest;
-        for (name, w) in &want.changes {
-            let Some(g) = got.changes.get(name) else {
-                failures.push(format!("{variant} {name}: no such tensor now"));
-                continue;
-            };
-            // A random ±1 projection of an error e is about ‖e‖ in size.
-            let ok = close(g.norm, w.norm, w.norm, floor)
-                && g.projections
-                    .iter()
-                    .zip(&w.projections)
-                    .all(|(a, b)| close(*a, *b, 4.0 * w.norm, floor));
-            if !ok {
-                failures.push(format!(
-                    "{variant} {name}: change norm {} vs {}, projections {:?} vs {:?}",
-                    g.norm, w.norm, g.projections, w.projections
-                ));
-            }
-        }
-        if got.changes.len() != want.changes.len() {
-            failures.push(format!(
-                "{variant}: {} tensors now, {} in the reference",
-                got.changes.len(),
-                want.changes.len()
-            ));
-        }
+        compare(variant, got, want, &mut failures);
+    }
+    // The same update with its passes split by lanes over two threads
+    // (`run.update_threads`), for a variant with and one without BRIM.
+    for variant in ["bimrl", "varibad-bebold"] {
+        let got = one_update(variant, 2);
+        let label = format!("{variant} (update_threads = 2)");
+        compare(&label, &got, &reference[variant], &mut failures);
     }
     assert!(
         failures.is_empty(),
@@ -237,4 +214,46 @@ fn one_update_equals_the_reference_update_for_every_variant() {
         failures.len(),
         failures.join("\n")
     );
+}
+
+/// Records in `failures` every way `got` differs from `want`.
+fn compare(
+    variant: &str,
+    got: &VariantReference,
+    want: &VariantReference,
+    failures: &mut Vec<String>,
+) {
+    for (k, &w) in &want.stats {
+        match got.stats.get(k) {
+            Some(&g) if (g - w).abs() <= STATS_REL_TOL * w.abs() + 1e-9 => {}
+            other => failures.push(format!("{variant} stat {k}: {other:?} vs {w}")),
+        }
+    }
+    let largest = want.changes.values().map(|c| c.norm).fold(0.0, f64::max);
+    let floor = FLOOR_OF_LARGEST * largest;
+    for (name, w) in &want.changes {
+        let Some(g) = got.changes.get(name) else {
+            failures.push(format!("{variant} {name}: no such tensor now"));
+            continue;
+        };
+        // A random ±1 projection of an error e is about ‖e‖ in size.
+        let ok = close(g.norm, w.norm, w.norm, floor)
+            && g.projections
+                .iter()
+                .zip(&w.projections)
+                .all(|(a, b)| close(*a, *b, 4.0 * w.norm, floor));
+        if !ok {
+            failures.push(format!(
+                "{variant} {name}: change norm {} vs {}, projections {:?} vs {:?}",
+                g.norm, w.norm, g.projections, w.projections
+            ));
+        }
+    }
+    if got.changes.len() != want.changes.len() {
+        failures.push(format!(
+            "{variant}: {} tensors now, {} in the reference",
+            got.changes.len(),
+            want.changes.len()
+        ));
+    }
 }
