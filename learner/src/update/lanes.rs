@@ -115,7 +115,7 @@ impl LaneSplit<'_> {
                 .expect("a replica holds the agent's variables");
         }
         let pass = &pass;
-        let (mut results, mut returned) = std::thread::scope(|s| {
+        let (results, mut returned) = std::thread::scope(|s| {
             let handles: Vec<_> = replicas
                 .into_iter()
                 .zip(rest)
@@ -145,7 +145,6 @@ impl LaneSplit<'_> {
         });
         returned.extend(idle);
         *self.replicas = returned;
-        results.shrink_to_fit();
         results
     }
 
