@@ -74,16 +74,32 @@ struct PartGraph {
     weights: Vec<Tensor>,
 }
 
-/// An agent's trainable weights in name order.
+/// An agent's trainable weights in name order (the optimiser's order).
 fn trainable(agent: &Agent) -> Vec<Tensor> {
-    let mut named: Vec<(String, Tensor)> = agent
-        .vs
-        .variables()
+    super::named_group(&agent.vs, |_| 0)
         .into_iter()
-        .filter(|(_, t)| t.requires_grad())
-        .collect();
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    named.into_iter().map(|(_, t)| t).collect()
+        .map(|(_, t, _)| t)
+        .collect()
+}
+
+/// Runs `first` on this thread and each of `rest` on a scoped thread of its
+/// own; a panic in any of them resumes here once all are joined.
+fn fan_out<A, B: Send>(
+    first: impl FnOnce() -> A,
+    rest: Vec<impl FnOnce() -> B + Send>,
+) -> (A, Vec<B>) {
+    std::thread::scope(|s| {
+        let handles: Vec<_> = rest.into_iter().map(|f| s.spawn(f)).collect();
+        let a = first();
+        let b = handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+            })
+            .collect();
+        (a, b)
+    })
 }
 
 impl LaneSplit<'_> {
@@ -115,34 +131,28 @@ impl LaneSplit<'_> {
                 .expect("a replica holds the agent's variables");
         }
         let pass = &pass;
-        let (results, mut returned) = std::thread::scope(|s| {
-            let handles: Vec<_> = replicas
-                .into_iter()
-                .zip(rest)
-                .map(|(replica, (lanes, len))| {
-                    s.spawn(move || {
-                        let r = pass(&replica.model, &lanes, len);
-                        let weights = trainable(&replica);
-                        (replica, r, weights)
-                    })
-                })
-                .collect();
-            let mut results = Vec::with_capacity(handles.len() + 1);
-            if let Some((lanes, len)) = first {
-                results.push((pass(&self.agent.model, &lanes, len), trainable(self.agent)));
-            }
-            let mut returned = Vec::with_capacity(handles.len());
-            for h in handles {
-                match h.join() {
-                    Ok((replica, r, weights)) => {
-                        returned.push(replica);
-                        results.push((r, weights));
-                    }
-                    Err(panic) => std::panic::resume_unwind(panic),
+        let others: Vec<_> = replicas
+            .into_iter()
+            .zip(rest)
+            .map(|(replica, (lanes, len))| {
+                move || {
+                    let r = pass(&replica.model, &lanes, len);
+                    let weights = trainable(&replica);
+                    (replica, r, weights)
                 }
-            }
-            (results, returned)
-        });
+            })
+            .collect();
+        let agent = self.agent;
+        let (head, others) = fan_out(
+            || first.map(|(lanes, len)| (pass(&agent.model, &lanes, len), trainable(agent))),
+            others,
+        );
+        let mut results: Vec<(R, Vec<Tensor>)> = head.into_iter().collect();
+        let mut returned = Vec::with_capacity(others.len());
+        for (replica, r, weights) in others {
+            returned.push(replica);
+            results.push((r, weights));
+        }
         returned.extend(idle);
         *self.replicas = returned;
         results
@@ -202,24 +212,11 @@ impl LaneGraphs {
     /// thread per part) and adds the weights' gradients to `agent`'s
     /// `.grad` in lane order. Call after the loss's backward.
     pub fn backward(self, agent: &Agent) {
-        let per_part: Vec<Vec<Option<Tensor>>> = std::thread::scope(|s| {
-            let mut parts = self.parts.into_iter();
-            let first = parts.next();
-            let handles: Vec<_> = parts
-                .map(|part| s.spawn(move || part_gradients(part)))
-                .collect();
-            let mut grads = Vec::with_capacity(handles.len() + 1);
-            if let Some(part) = first {
-                grads.push(part_gradients(part));
-            }
-            for h in handles {
-                match h.join() {
-                    Ok(g) => grads.push(g),
-                    Err(panic) => std::panic::resume_unwind(panic),
-                }
-            }
-            grads
-        });
+        let mut parts = self.parts.into_iter();
+        let first = parts.next();
+        let rest: Vec<_> = parts.map(|part| move || part_gradients(part)).collect();
+        let (head, rest) = fan_out(|| first.map(part_gradients), rest);
+        let per_part: Vec<Vec<Option<Tensor>>> = head.into_iter().chain(rest).collect();
         for (i, p) in trainable(agent).iter().enumerate() {
             let mut total: Option<Tensor> = None;
             for g in per_part
