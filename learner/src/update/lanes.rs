@@ -89,7 +89,18 @@ fn fan_out<A, B: Send>(
     rest: Vec<impl FnOnce() -> B + Send>,
 ) -> (A, Vec<B>) {
     std::thread::scope(|s| {
-        let handles: Vec<_> = rest.into_iter().map(|f| s.spawn(f)).collect();
+        // Named so that `top -H` tells a lane's thread from the main thread
+        // (an unnamed thread inherits the process's name).
+        let handles: Vec<_> = rest
+            .into_iter()
+            .enumerate()
+            .map(|(i, f)| {
+                std::thread::Builder::new()
+                    .name(format!("update-lane-{}", i + 1))
+                    .spawn_scoped(s, f)
+                    .unwrap_or_else(|err| panic!("spawning an update lane thread: {err}"))
+            })
+            .collect();
         let a = first();
         let b = handles
             .into_iter()
