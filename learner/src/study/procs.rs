@@ -25,6 +25,23 @@ use crate::distributed::ADDR_FILE;
 /// (a wrong binary or a refused connection, not churn).
 const MAX_ACTOR_EXITS: u32 = 5;
 
+/// glibc's variable for the size from which `malloc` maps memory of its
+/// own instead of carving it from the heap.
+const MMAP_THRESHOLD: &str = "MALLOC_MMAP_THRESHOLD_";
+
+/// The allocator setting a study's learners run with, unless the study's
+/// own environment sets it (then the children inherit that). glibc's
+/// threshold is dynamic: once a large block is freed it rises (to 32 MiB),
+/// so the update's big, short-lived tensors come from the heap, which
+/// fragments and keeps its high-water mark; pinned at 128 KiB they are
+/// mapped and unmapped, and returned to the system. On KeyCorridorS3R2 a
+/// VariBAD+BeBold run peaked at 1.97 GiB with it against 2.39 GiB without,
+/// 2 % slower (docs/performance.md, "The allocator's high-water
+/// mark"). The soak drill pins it for the same reason.
+fn learner_allocator_env(set_by_user: bool) -> Option<(&'static str, &'static str)> {
+    (!set_by_user).then_some((MMAP_THRESHOLD, "131072"))
+}
+
 /// The binaries a study starts.
 #[derive(Clone, Debug)]
 pub struct Binaries {
@@ -117,6 +134,9 @@ pub(super) fn spawn(
         .arg(&dir)
         .arg("--checkpoint-every")
         .arg(spec.checkpoint_every.unwrap_or(5).to_string());
+    if let Some((key, value)) = learner_allocator_env(std::env::var_os(MMAP_THRESHOLD).is_some()) {
+        cmd.env(key, value);
+    }
     let log = dir.join("train.log");
     redirect(&mut cmd, &log)?;
     let trainer = cmd
@@ -271,6 +291,15 @@ fn seed_slot(seed: i64, actor: usize) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn learners_pin_the_mmap_threshold_unless_the_user_set_it() {
+        assert_eq!(
+            learner_allocator_env(false),
+            Some(("MALLOC_MMAP_THRESHOLD_", "131072"))
+        );
+        assert_eq!(learner_allocator_env(true), None);
+    }
 
     #[test]
     fn actors_of_runs_get_distinct_seed_slots_in_range() {
