@@ -1306,9 +1306,6 @@ mod tests {
         }
     }
 
-    /// The ELBO's reconstruction differentiated a few pairs at a time (here
-    /// 7 of a minibatch's ~48, so the last chunk is short) gives the update
-    /// that one chunk gives: chunks bound memory, not the loss.
     /// One update whose passes are split by lanes over two threads
     /// (`run.update_threads = 2`: `update::lanes`) changes every weight as
     /// the serial update does and reports the same losses and memory
@@ -1329,6 +1326,9 @@ mod tests {
         }
     }
 
+    /// The ELBO's reconstruction differentiated a few pairs at a time (here
+    /// 7 of a minibatch's ~48, so the last chunk is short) gives the update
+    /// that one chunk gives: chunks bound memory, not the loss.
     #[test]
     fn an_update_with_the_elbo_in_chunks_equals_the_update_in_one() {
         for variant in ["bimrl", "varibad"] {

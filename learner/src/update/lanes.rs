@@ -118,6 +118,11 @@ impl LaneSplit<'_> {
         self.replicas.len() + 1
     }
 
+    /// Whether a pass runs serially: no replica, or one lane to run.
+    fn serial(&self, n: i64) -> bool {
+        self.replicas.is_empty() || n < 2
+    }
+
     /// Runs `pass` on every part's lanes: the first part on this thread
     /// with the agent, each other on its own thread with a replica.
     /// Returns each part's result and the trainable weights it read.
@@ -172,7 +177,7 @@ impl LaneSplit<'_> {
     /// A pass without a graph (the update's current-weights pass).
     pub fn forward_no_grad(&mut self, inputs: &SequenceInputs, n: i64) -> SequenceOutput {
         let (tbptt, device) = (self.tbptt, self.device);
-        if self.replicas.is_empty() || n < 2 {
+        if self.serial(n) {
             return tch::no_grad(|| sequence_forward(&self.agent.model, inputs, n, tbptt, device));
         }
         // Grad mode is per thread: each part sets its own.
@@ -190,7 +195,7 @@ impl LaneSplit<'_> {
         n: i64,
     ) -> (SequenceOutput, Option<LaneGraphs>) {
         let (tbptt, device) = (self.tbptt, self.device);
-        if self.replicas.is_empty() || n < 2 {
+        if self.serial(n) {
             let out = sequence_forward(&self.agent.model, inputs, n, tbptt, device);
             return (out, None);
         }
