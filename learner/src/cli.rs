@@ -20,7 +20,7 @@ use crate::service::DEFAULT_INITIAL_CREDITS;
 #[derive(Parser, Debug)]
 #[command(
     name = "learner",
-    version,
+    version = concat!(env!("CARGO_PKG_VERSION"), " (", env!("BIMRL_BUILD_COMMIT"), ")"),
     about = "BIMRL learner: trains BIMRL (or a baseline) on MiniGrid meta-RL tasks"
 )]
 pub struct Args {

@@ -30,6 +30,17 @@ pub const FINAL_EVAL_OFFSET: u64 = 1 << 40;
 /// The file whose presence marks a run as finished.
 pub const FINAL_EVAL_FILE: &str = "final_eval.csv";
 
+/// One row per process that trained the run: where it started (frames,
+/// updates), the commit its binary was built from and when, so that a run
+/// resumed by another build says which update each build trained.
+pub const BUILDS_FILE: &str = "builds.csv";
+
+/// The commit this binary was built from (`-dirty` when its code differed
+/// from it; `unknown` outside a git checkout). Set by `build.rs`.
+pub const BUILD_COMMIT: &str = env!("BIMRL_BUILD_COMMIT");
+
+const BUILDS_HEADER: &str = "frames,updates,commit,started_unix";
+
 /// Checkpointing of a run.
 #[derive(Clone, Debug)]
 pub struct CheckpointPolicy {
@@ -96,6 +107,21 @@ impl RunRecorder {
             learner.updates,
         )?;
         let events = EventWriter::create(run_dir, resumed.then_some(learner.frames))?;
+        let mut builds = open_csv(
+            &run_dir.join(BUILDS_FILE),
+            resumed,
+            BUILDS_HEADER,
+            learner.updates,
+        )?;
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_secs());
+        writeln!(
+            builds,
+            "{},{},{BUILD_COMMIT},{now}",
+            learner.frames, learner.updates
+        )
+        .context("writing builds.csv")?;
         Ok(RunRecorder {
             spec: lookup(&cfg.run.env_id)?,
             cfg: cfg.clone(),
@@ -645,6 +671,13 @@ mod tests {
         );
         let final_rows = column(&dir.join(FINAL_EVAL_FILE), "tasks");
         assert_eq!(final_rows, ["3", "3"]);
+        // One builds.csv row per process: the fresh start and the resume
+        // (from update n − 1's checkpoint), each naming this build.
+        let starts = column(&dir.join(BUILDS_FILE), "updates");
+        assert_eq!(starts, ["0".to_owned(), (n - 1).to_string()]);
+        let commits = column(&dir.join(BUILDS_FILE), "commit");
+        assert!(!BUILD_COMMIT.is_empty() && !BUILD_COMMIT.contains(','));
+        assert_eq!(commits, [BUILD_COMMIT, BUILD_COMMIT]);
         std::fs::remove_dir_all(&dir).ok();
     }
 

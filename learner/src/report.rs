@@ -16,7 +16,7 @@ use anyhow::{Context, Result};
 
 use crate::eval::EvalRow;
 use crate::plot::{line_chart, Chart, Series, XAxis, PALETTE};
-use crate::recorder::FINAL_EVAL_FILE;
+use crate::recorder::{BUILDS_FILE, FINAL_EVAL_FILE};
 use crate::study::{short_task, StudyRun, StudySpec};
 
 /// Parses an evaluation CSV (header `frames,updates,mode,tasks,return_ep1..`);
@@ -50,6 +50,9 @@ pub struct RunData {
     pub frames: u64,
     /// Wall-clock seconds of training so far.
     pub wall_s: f64,
+    /// The builds that trained it (`builds.csv`): from which update, which
+    /// commit. Empty for runs trained before runs recorded their build.
+    pub builds: Vec<(u64, String)>,
 }
 
 /// Reads a run dir (absent files give an empty record: a pending run).
@@ -77,7 +80,90 @@ pub fn read_run(run: &StudyRun, dir: &Path) -> Result<RunData> {
         final_eval,
         frames: progress.frames,
         wall_s: progress.wall_s,
+        builds: read_builds(&dir.join(BUILDS_FILE))?,
     })
+}
+
+/// `(updates, commit)` per row of a run's `builds.csv` (none without one).
+fn read_builds(path: &Path) -> Result<Vec<(u64, String)>> {
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .with_context(|| format!("{} has no `{name}` column", path.display()))
+    };
+    let (u, c) = (col("updates")?, col("commit")?);
+    let mut rows = Vec::new();
+    for line in lines.filter(|l| !l.trim().is_empty()) {
+        let cells: Vec<&str> = line.split(',').collect();
+        // A row torn by a kill mid-write is skipped, as the trainer does.
+        if let (Some(Ok(updates)), Some(commit)) =
+            (cells.get(u).map(|x| x.parse::<u64>()), cells.get(c))
+        {
+            rows.push((updates, (*commit).to_owned()));
+        }
+    }
+    Ok(rows)
+}
+
+/// The page's "Code:" line: which commits built the runs (and from which
+/// update, where a run was resumed by another build), the runs that predate
+/// build recording, and the commit the page was generated at.
+fn code_line(runs: &[&RunData], head: &str) -> String {
+    let mut by_commit: BTreeMap<&str, usize> = BTreeMap::new();
+    let (mut unrecorded, mut partly) = (0, 0);
+    for r in runs.iter().filter(|r| r.frames > 0) {
+        match r.builds.first() {
+            None => unrecorded += 1,
+            Some((first, _)) => {
+                if *first > 0 {
+                    partly += 1;
+                }
+                let mut seen: Vec<&str> = r.builds.iter().map(|(_, c)| c.as_str()).collect();
+                seen.sort_unstable();
+                seen.dedup();
+                for c in seen {
+                    *by_commit.entry(c).or_default() += 1;
+                }
+            }
+        }
+    }
+    let mut parts = Vec::new();
+    if !by_commit.is_empty() {
+        let list: Vec<String> = by_commit
+            .iter()
+            .map(|(c, n)| format!("`{c}` ({n} run{})", if *n == 1 { "" } else { "s" }))
+            .collect();
+        let mut s = format!("the runs' binaries were built from {}", list.join(", "));
+        if partly > 0 {
+            let _ = write!(
+                s,
+                " ({partly} of them only from a resume on: they started before runs recorded \
+                 their build)"
+            );
+        }
+        parts.push(s);
+    }
+    if unrecorded > 0 {
+        parts.push(format!(
+            "{unrecorded} run{} trained before runs recorded their build (`{BUILDS_FILE}`) \
+             and name{} no commit",
+            if unrecorded == 1 { "" } else { "s" },
+            if unrecorded == 1 { "s" } else { "" }
+        ));
+    }
+    parts.push(format!("this page was generated at commit `{head}`"));
+    format!(
+        "Code: {}; each run's resolved config is `config.toml` in its run dir.\n",
+        parts.join("; ")
+    )
 }
 
 /// Two-sided 95% Student-t critical value for `df` degrees of freedom.
@@ -207,11 +293,12 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
              default window, where one actor's tasks are 3 versions old).\n"
         );
     }
-    let _ = writeln!(
-        md,
-        "Code: commit `{}`; each run's resolved config is `config.toml` in its run dir.\n",
-        git_commit()
-    );
+    let all: Vec<&RunData> = by_task
+        .values()
+        .flat_map(|v| v.values())
+        .flatten()
+        .collect();
+    let _ = writeln!(md, "{}", code_line(&all, &git_commit()));
     let discussion = existing_discussion(page);
     let _ = writeln!(
         md,
@@ -577,6 +664,7 @@ mod tests {
             final_eval: Some((row(1000, r4, s4), row(1000, r4, s4))),
             frames: 1000,
             wall_s: 1.0,
+            builds: Vec::new(),
         }
     }
 
@@ -642,6 +730,53 @@ mod tests {
         assert_eq!(
             relative(Path::new("results/a/b.png"), Path::new("docs")),
             "../results/a/b.png"
+        );
+    }
+
+    #[test]
+    fn the_code_line_names_the_commits_that_built_the_runs() {
+        let dir = std::env::temp_dir().join(format!("bimrl-builds-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join(BUILDS_FILE);
+        // A run resumed by a second build, its last row torn by a kill.
+        std::fs::write(
+            &path,
+            "frames,updates,commit,started_unix\n0,0,aaa,1\n900,9,bbb,2\n950,9",
+        )
+        .expect("write");
+        let builds = read_builds(&path).expect("read");
+        assert_eq!(builds, [(0, "aaa".to_owned()), (9, "bbb".to_owned())]);
+        assert!(read_builds(&dir.join("none.csv"))
+            .expect("absent")
+            .is_empty());
+        std::fs::write(&path, "frames,commit\n0,aaa\n").expect("write");
+        let err = read_builds(&path).expect_err("no updates column");
+        assert!(
+            format!("{err:#}").contains("no `updates` column"),
+            "{err:#}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
+
+        let mut resumed = data(0, 1, 0.5, 0.5, Vec::new());
+        resumed.builds = builds;
+        let mut late = data(0, 2, 0.5, 0.5, Vec::new());
+        late.builds = vec![(40, "bbb".to_owned())];
+        let old = data(0, 3, 0.5, 0.5, Vec::new());
+        let mut pending = data(0, 4, 0.0, 0.0, Vec::new());
+        pending.frames = 0;
+        let line = code_line(&[&resumed, &late, &old, &pending], "ccc");
+        assert_eq!(
+            line,
+            "Code: the runs' binaries were built from `aaa` (1 run), `bbb` (2 runs) (1 of them \
+             only from a resume on: they started before runs recorded their build); 1 run \
+             trained before runs recorded their build (`builds.csv`) and names no commit; this \
+             page was generated at commit `ccc`; each run's resolved config is `config.toml` in \
+             its run dir.\n"
+        );
+        assert_eq!(
+            code_line(&[], "ccc"),
+            "Code: this page was generated at commit `ccc`; each run's resolved config is \
+             `config.toml` in its run dir.\n"
         );
     }
 }
