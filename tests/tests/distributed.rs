@@ -1030,7 +1030,27 @@ fn a_study_survives_interruption_resumes_and_reports() {
         assert_eq!(updates, want, "seed {s}: one row per update");
         let cfg = std::fs::read_to_string(d.join("config.toml")).expect("config");
         assert!(cfg.contains(&format!("seed = {s}")), "seed {s}: {cfg}");
+        // One builds.csv row per trainer process: the start and the resume.
+        let builds = std::fs::read_to_string(d.join("builds.csv")).expect("builds.csv");
+        let rows: Vec<Vec<&str>> = builds
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').collect())
+            .collect();
+        assert_eq!(rows.len(), 2, "seed {s}: {builds}");
+        assert_eq!(rows[0][1], "0", "seed {s}: {builds}");
+        assert!(rows[1][1].parse::<u64>().expect("updates") >= 1, "{builds}");
+        assert!(
+            !rows[0][2].is_empty() && rows[0][2] == rows[1][2],
+            "{builds}"
+        );
     }
+    let commit = std::fs::read_to_string(run_dir(1).join("builds.csv")).expect("builds.csv");
+    let commit = commit
+        .lines()
+        .nth(1)
+        .and_then(|l| l.split(',').nth(2))
+        .expect("commit");
     let mut third = Proc::spawn(
         &binaries().0,
         &args(&[]),
@@ -1045,6 +1065,10 @@ fn a_study_survives_interruption_resumes_and_reports() {
         .find(|l| l.starts_with("| rl2 | 2 (2) |"))
         .unwrap_or_else(|| panic!("no finished rl2 row in\n{md}"));
     assert!(row.contains("| 4 |"), "4 final tasks: {row}");
+    assert!(
+        md.contains(&format!("built from `{commit}` (2 runs)")),
+        "the runs' commit on the page:\n{md}"
+    );
     assert!(dir.join("runs/empty-5x5-v0-methods.png").is_file());
     assert!(dir.join("runs/empty-5x5-v0-adaptation.png").is_file());
     // A bad spec is refused before anything starts, naming the field.
