@@ -23,6 +23,7 @@ pub mod buffer;
 pub mod checkpoint;
 pub mod cli;
 pub mod config;
+pub mod csv_table;
 pub mod distributed;
 pub mod eval;
 pub mod exploration;

@@ -17,6 +17,7 @@ use tch::Device;
 
 use crate::checkpoint;
 use crate::config::TrainConfig;
+use crate::csv_table::CsvTable;
 use crate::eval::{eval_csv_header, eval_csv_row, evaluate_pair, EvalPair, EvalResult, EvalRow};
 use crate::tensorboard::EventWriter;
 use crate::trainer::{csv_header, write_csv_row, CurvePoint};
@@ -438,19 +439,17 @@ fn row_updates(line: &str) -> Option<u64> {
 
 /// The `wall_s` of the last `metrics.csv` row at or before `updates`.
 fn last_wall_clock(path: &Path, updates: u64) -> f64 {
-    let Ok(text) = std::fs::read_to_string(path) else {
+    let Ok(table) = CsvTable::read(path) else {
         return 0.0;
     };
-    let mut lines = text.lines();
-    let Some(col) = lines
-        .next()
-        .and_then(|h| h.split(',').position(|c| c == "wall_s"))
-    else {
+    let (Some(u), Some(w)) = (table.column("updates"), table.column("wall_s")) else {
         return 0.0;
     };
-    lines
-        .filter(|l| row_updates(l).is_some_and(|u| u <= updates))
-        .filter_map(|l| l.split(',').nth(col)?.parse::<f64>().ok())
+    table
+        .pairs::<u64, f64>(u, w)
+        .into_iter()
+        .filter(|&(n, _)| n <= updates)
+        .map(|(_, wall)| wall)
         .next_back()
         .unwrap_or(0.0)
 }

@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
+use crate::csv_table::CsvTable;
 use crate::eval::EvalRow;
 use crate::plot::{line_chart, Chart, Series, XAxis, PALETTE};
 use crate::recorder::{BUILDS_FILE, FINAL_EVAL_FILE};
@@ -53,6 +54,9 @@ pub struct RunData {
     /// The builds that trained it (`builds.csv`): from which update, which
     /// commit. Empty for runs trained before runs recorded their build.
     pub builds: Vec<(u64, String)>,
+    /// `(updates, wall_s)` per `metrics.csv` row: the training wall clock
+    /// after each update, counted across resumes.
+    pub wall_by_update: Vec<(u64, f64)>,
 }
 
 /// Reads a run dir (absent files give an empty record: a pending run).
@@ -81,6 +85,7 @@ pub fn read_run(run: &StudyRun, dir: &Path) -> Result<RunData> {
         frames: progress.frames,
         wall_s: progress.wall_s,
         builds: read_builds(&dir.join(BUILDS_FILE))?,
+        wall_by_update: read_wall_clock(&dir.join("metrics.csv")),
     })
 }
 
@@ -89,28 +94,26 @@ fn read_builds(path: &Path) -> Result<Vec<(u64, String)>> {
     if !path.is_file() {
         return Ok(Vec::new());
     }
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let table = CsvTable::read(path).with_context(|| format!("reading {}", path.display()))?;
     let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
+        table
+            .column(name)
             .with_context(|| format!("{} has no `{name}` column", path.display()))
     };
-    let (u, c) = (col("updates")?, col("commit")?);
-    let mut rows = Vec::new();
-    for line in lines.filter(|l| !l.trim().is_empty()) {
-        let cells: Vec<&str> = line.split(',').collect();
-        // A row torn by a kill mid-write is skipped, as the trainer does.
-        if let (Some(Ok(updates)), Some(commit)) =
-            (cells.get(u).map(|x| x.parse::<u64>()), cells.get(c))
-        {
-            rows.push((updates, (*commit).to_owned()));
-        }
+    // A row torn by a kill mid-write is skipped, as the trainer does.
+    Ok(table.pairs(col("updates")?, col("commit")?))
+}
+
+/// `(updates, wall_s)` per row of a run's `metrics.csv` (none before its
+/// first update, or from a file without those columns).
+fn read_wall_clock(path: &Path) -> Vec<(u64, f64)> {
+    let Ok(table) = CsvTable::read(path) else {
+        return Vec::new();
+    };
+    match (table.column("updates"), table.column("wall_s")) {
+        (Some(u), Some(w)) => table.pairs(u, w),
+        _ => Vec::new(),
     }
-    Ok(rows)
 }
 
 /// The page's "Code:" line: which commits built the runs (and from which
@@ -218,6 +221,40 @@ fn frames_to(curve: &[EvalRow], level: f64) -> Option<u64> {
         .map(|r| r.frames)
 }
 
+/// The training wall clock (seconds) at the first evaluation where
+/// episode-4 success ≥ `level`: that of the last update at or before it.
+fn wall_clock_to(run: &RunData, level: f64) -> Option<f64> {
+    let hit = run
+        .curve
+        .iter()
+        .find(|r| r.success.last().is_some_and(|&s| s >= level))?;
+    run.wall_by_update
+        .iter()
+        .filter(|(u, _)| *u <= hit.updates)
+        .map(|(_, w)| *w)
+        .next_back()
+}
+
+/// The cell "A / B min": the mean over the runs that reached each level
+/// of their wall clock to episode-4 success 0.5 and 0.9.
+fn wall_clock_cell(runs: &[RunData]) -> String {
+    let mean_minutes = |level: f64| {
+        let hits: Vec<f64> = runs
+            .iter()
+            .filter_map(|r| wall_clock_to(r, level))
+            .collect();
+        (!hits.is_empty()).then(|| hits.iter().sum::<f64>() / hits.len() as f64 / 60.0)
+    };
+    match (mean_minutes(0.5), mean_minutes(0.9)) {
+        (None, None) => "not reached".to_owned(),
+        (Some(a), None) => format!("{a:.0} min / not reached"),
+        (a, Some(b)) => format!(
+            "{} / {b:.0} min",
+            a.map_or("-".to_owned(), |a| format!("{a:.0}"))
+        ),
+    }
+}
+
 /// The mean-over-seeds curve with its band, on a grid up to each seed's
 /// own progress (only x every seed has reached).
 /// A mean curve's points and its band `(x, low, high)`.
@@ -278,7 +315,10 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
          `metrics.csv` in each run dir under `{}`). Final evaluation: the same held-out tasks \
          for every run, greedy and sampled actions; ± is the 95% CI over seeds (Student t). \
          \"Frames to 0.5 / 0.9\" is the first periodic evaluation with greedy episode-4 success \
-         at or above that level (mean over the seeds that reached it, and how many did).\n",
+         at or above that level (mean over the seeds that reached it, and how many did); \
+         \"wall-clock to 0.5 / 0.9\" is the run's wall clock at that evaluation (`wall_s` of \
+         `metrics.csv`: training and periodic evaluations, summed over resumes), which depends on the host \
+         and on what else ran beside the run, so compare it only between runs that ran alike.\n",
         spec_path.display(),
         rel(&out)
     );
@@ -399,11 +439,11 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
         }
         let _ = writeln!(
             md,
-            "| method | seeds (done) | frames trained | tasks | ep-1 return | ep-4 return | ep-4 success | ep-4 − ep-1 | ep-4 return (sampled) | ep-4 success (sampled) | frames to 0.5 | frames to 0.9 | wall-clock | frames/s |"
+            "| method | seeds (done) | frames trained | tasks | ep-1 return | ep-4 return | ep-4 success | ep-4 − ep-1 | ep-4 return (sampled) | ep-4 success (sampled) | frames to 0.5 | frames to 0.9 | wall-clock to 0.5 / 0.9 | wall-clock | frames/s |"
         );
         let _ = writeln!(
             md,
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
         );
         for (variant, runs) in variants {
             let finals: Vec<&(EvalRow, EvalRow)> =
@@ -437,7 +477,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             let budget: u64 = runs.iter().map(|r| r.run.frames).sum();
             let _ = writeln!(
                 md,
-                "| {variant} | {} ({}) | {:.2}M / {:.2}M | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {} |",
+                "| {variant} | {} ({}) | {:.2}M / {:.2}M | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {} |",
                 runs.len(),
                 finals.len(),
                 frames / 1e6,
@@ -451,6 +491,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                 col(&|f| last(&f.1.success)),
                 reach(0.5),
                 reach(0.9),
+                wall_clock_cell(runs),
                 wall / 60.0,
                 if secs > 0.0 {
                     format!("{:.0}", frames / secs)
@@ -665,6 +706,7 @@ mod tests {
             frames: 1000,
             wall_s: 1.0,
             builds: Vec::new(),
+            wall_by_update: Vec::new(),
         }
     }
 
@@ -731,6 +773,45 @@ mod tests {
             relative(Path::new("results/a/b.png"), Path::new("docs")),
             "../results/a/b.png"
         );
+    }
+
+    #[test]
+    fn wall_clock_to_a_level_is_read_at_the_update_of_the_first_evaluation_reaching_it() {
+        let at_update = |updates: u64, s4: f64| EvalRow {
+            updates,
+            ..row(updates * 100, 0.5, s4)
+        };
+        let mut fast = data(0, 1, 0.7, 0.95, Vec::new());
+        fast.curve = vec![at_update(5, 0.4), at_update(10, 0.6), at_update(15, 0.95)];
+        // Update 15's metrics row was torn: its evaluation counts the wall
+        // clock of update 14.
+        let dir = std::env::temp_dir().join(format!("bimrl-wall-to-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let metrics = dir.join("metrics.csv");
+        std::fs::write(
+            &metrics,
+            "frames,updates,fps,wall_s\n100,1,1,60\n500,5,1,300\n1000,10,1,600\n1400,14,1,840\n1500,15\n",
+        )
+        .unwrap();
+        fast.wall_by_update = read_wall_clock(&metrics);
+        assert_eq!(wall_clock_to(&fast, 0.5), Some(600.0));
+        assert_eq!(wall_clock_to(&fast, 0.9), Some(840.0));
+        assert_eq!(wall_clock_to(&fast, 0.99), None);
+        let mut slow = data(0, 2, 0.6, 0.7, Vec::new());
+        slow.curve = vec![at_update(5, 0.7)];
+        slow.wall_by_update = vec![(5, 1200.0)];
+        // 0.5: (600 + 1200) / 2 s; 0.9: the first run only.
+        assert_eq!(
+            wall_clock_cell(&[fast.clone(), slow.clone()]),
+            "15 / 14 min"
+        );
+        assert_eq!(wall_clock_cell(&[slow]), "20 min / not reached");
+        let none = data(0, 3, 0.0, 0.0, Vec::new());
+        assert_eq!(wall_clock_cell(&[none]), "not reached");
+        // A file without a wall_s column gives no clock, not an error.
+        std::fs::write(&metrics, "frames,updates\n100,1\n").unwrap();
+        assert!(read_wall_clock(&metrics).is_empty());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -19,6 +19,7 @@ use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
 use crate::config::TrainConfig;
+use crate::csv_table::CsvTable;
 use crate::recorder::FINAL_EVAL_FILE;
 
 mod procs;
@@ -302,23 +303,14 @@ impl Default for Progress {
 
 /// Reads a run's progress (zeros, and no return, before its first update).
 pub fn progress(dir: &Path) -> Progress {
-    let Ok(text) = std::fs::read_to_string(dir.join("metrics.csv")) else {
+    let Ok(table) = CsvTable::read(&dir.join("metrics.csv")) else {
         return Progress::default();
     };
-    let mut lines = text.lines();
-    let Some(header) = lines.next() else {
+    let Some(last) = table.rows().next_back() else {
         return Progress::default();
     };
-    let cols: Vec<&str> = header.split(',').collect();
-    let Some(last) = lines.rfind(|l| !l.trim().is_empty()) else {
-        return Progress::default();
-    };
-    let cells: Vec<&str> = last.split(',').collect();
-    let get = |name: &str| -> Option<&str> {
-        cols.iter()
-            .position(|c| *c == name)
-            .and_then(|i| cells.get(i).copied())
-    };
+    let get =
+        |name: &str| -> Option<&str> { table.column(name).and_then(|i| last.get(i).copied()) };
     Progress {
         frames: get("frames").and_then(|v| v.parse().ok()).unwrap_or(0),
         fps: get("fps").and_then(|v| v.parse().ok()).unwrap_or(0.0),
