@@ -43,16 +43,6 @@ impl CsvTable {
             .map(|l| l.split(',').collect())
     }
 
-    /// Per row, the cell of column `col` parsed as `T` (`None` where the row
-    /// is torn or the cell does not parse).
-    pub fn parsed<T: std::str::FromStr>(
-        &self,
-        col: usize,
-    ) -> impl DoubleEndedIterator<Item = Option<T>> + '_ {
-        self.rows()
-            .map(move |cells| cells.get(col).and_then(|c| c.parse().ok()))
-    }
-
     /// `(a, b)` per row where both cells parse; other rows are skipped.
     pub fn pairs<A: std::str::FromStr, B: std::str::FromStr>(
         &self,
@@ -80,8 +70,7 @@ mod tests {
         assert_eq!(t.column("wall_s"), Some(2));
         assert_eq!(t.column("fps"), None);
         assert_eq!(t.rows().count(), 4);
-        let walls: Vec<Option<f64>> = t.parsed(2).collect();
-        assert_eq!(walls, vec![Some(2.5), Some(4.0), None, Some(9.0)]);
+        assert_eq!(t.rows().nth(2), Some(vec!["30", "3"]));
         let pairs: Vec<(u64, f64)> = t.pairs(1, 2);
         assert_eq!(pairs, vec![(1, 2.5), (2, 4.0)]);
     }
