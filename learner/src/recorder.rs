@@ -94,7 +94,7 @@ impl RunRecorder {
         let eval_path = run_dir.join("eval.csv");
         let (wall_before, curve) = if resumed {
             (
-                last_wall_clock(&metrics_path, learner.updates),
+                wall_clock_at(&read_wall_clock(&metrics_path), learner.updates).unwrap_or(0.0),
                 read_curve(&eval_path, learner.updates, episodes),
             )
         } else {
@@ -437,21 +437,26 @@ fn row_updates(line: &str) -> Option<u64> {
     line.split(',').nth(1)?.parse().ok()
 }
 
-/// The `wall_s` of the last `metrics.csv` row at or before `updates`.
-fn last_wall_clock(path: &Path, updates: u64) -> f64 {
+/// `(updates, wall_s)` per row of a run's `metrics.csv`: the run's wall
+/// clock after each update, summed over resumes (none before its first
+/// update, or from a file without those columns).
+pub fn read_wall_clock(path: &Path) -> Vec<(u64, f64)> {
     let Ok(table) = CsvTable::read(path) else {
-        return 0.0;
+        return Vec::new();
     };
-    let (Some(u), Some(w)) = (table.column("updates"), table.column("wall_s")) else {
-        return 0.0;
-    };
-    table
-        .pairs::<u64, f64>(u, w)
-        .into_iter()
-        .filter(|&(n, _)| n <= updates)
-        .map(|(_, wall)| wall)
+    match (table.column("updates"), table.column("wall_s")) {
+        (Some(u), Some(w)) => table.pairs(u, w),
+        _ => Vec::new(),
+    }
+}
+
+/// The wall clock of the last row of `rows` (from [`read_wall_clock`]) at
+/// or before `updates`.
+pub fn wall_clock_at(rows: &[(u64, f64)], updates: u64) -> Option<f64> {
+    rows.iter()
+        .filter(|(u, _)| *u <= updates)
+        .map(|(_, wall)| *wall)
         .next_back()
-        .unwrap_or(0.0)
 }
 
 /// The evaluations of `eval.csv` up to `updates`, greedy and sampled rows

@@ -17,7 +17,7 @@ use anyhow::{Context, Result};
 use crate::csv_table::CsvTable;
 use crate::eval::EvalRow;
 use crate::plot::{line_chart, Chart, Series, XAxis, PALETTE};
-use crate::recorder::{BUILDS_FILE, FINAL_EVAL_FILE};
+use crate::recorder::{read_wall_clock, wall_clock_at, BUILDS_FILE, FINAL_EVAL_FILE};
 use crate::study::{short_task, StudyRun, StudySpec};
 
 /// Parses an evaluation CSV (header `frames,updates,mode,tasks,return_ep1..`);
@@ -102,18 +102,6 @@ fn read_builds(path: &Path) -> Result<Vec<(u64, String)>> {
     };
     // A row torn by a kill mid-write is skipped, as the trainer does.
     Ok(table.pairs(col("updates")?, col("commit")?))
-}
-
-/// `(updates, wall_s)` per row of a run's `metrics.csv` (none before its
-/// first update, or from a file without those columns).
-fn read_wall_clock(path: &Path) -> Vec<(u64, f64)> {
-    let Ok(table) = CsvTable::read(path) else {
-        return Vec::new();
-    };
-    match (table.column("updates"), table.column("wall_s")) {
-        (Some(u), Some(w)) => table.pairs(u, w),
-        _ => Vec::new(),
-    }
 }
 
 /// The page's "Code:" line: which commits built the runs (and from which
@@ -213,26 +201,23 @@ fn at(curve: &[EvalRow], k: usize, x: f64) -> Option<f64> {
     curve.last().map(|r| r.returns[k])
 }
 
-/// The frames at the first evaluation where episode-4 success ≥ `level`.
-fn frames_to(curve: &[EvalRow], level: f64) -> Option<u64> {
+/// The first evaluation where episode-4 success ≥ `level`.
+fn first_reaching(curve: &[EvalRow], level: f64) -> Option<&EvalRow> {
     curve
         .iter()
         .find(|r| r.success.last().is_some_and(|&s| s >= level))
-        .map(|r| r.frames)
+}
+
+/// The frames at the first evaluation where episode-4 success ≥ `level`.
+fn frames_to(curve: &[EvalRow], level: f64) -> Option<u64> {
+    first_reaching(curve, level).map(|r| r.frames)
 }
 
 /// The training wall clock (seconds) at the first evaluation where
 /// episode-4 success ≥ `level`: that of the last update at or before it.
 fn wall_clock_to(run: &RunData, level: f64) -> Option<f64> {
-    let hit = run
-        .curve
-        .iter()
-        .find(|r| r.success.last().is_some_and(|&s| s >= level))?;
-    run.wall_by_update
-        .iter()
-        .filter(|(u, _)| *u <= hit.updates)
-        .map(|(_, w)| *w)
-        .next_back()
+    let hit = first_reaching(&run.curve, level)?;
+    wall_clock_at(&run.wall_by_update, hit.updates)
 }
 
 /// The cell "A / B min": the mean over the runs that reached each level
