@@ -112,6 +112,7 @@ total_frames = 1_000_000_000
 [sampler]
 num_envs = 4
 tasks_per_update = 4
+update_budget = "tasks"
 [eval]
 every_updates = 1_000_000
 tasks = 1

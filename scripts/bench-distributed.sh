@@ -13,7 +13,7 @@ set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
 secs=${1:-60}
-num_envs=${2:-64}
+num_envs=${2:-16}                 # the default config's sampler.num_envs
 env_id=${3:-MiniGrid-MultiRoom-N4-S5-v1}
 variant=${4:-bimrl}
 source scripts/loopback-cluster.sh

@@ -69,8 +69,9 @@ pub struct Args {
     /// Learner address, e.g. http://127.0.0.1:50051 (https://… with --tls-ca).
     #[arg(long)]
     pub learner_addr: String,
-    /// Environments stepped in one batch (= tasks per round).
-    #[arg(long, default_value_t = 64)]
+    /// Environments stepped in one batch (= tasks per round); the default
+    /// is the learner config's `sampler.num_envs`, one update's worth.
+    #[arg(long, default_value_t = 16)]
     pub num_envs: usize,
     /// Shared secret the learner requires (also BIMRL_AUTH_TOKEN).
     #[arg(long, env = "BIMRL_AUTH_TOKEN", hide_env_values = true)]

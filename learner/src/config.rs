@@ -62,7 +62,9 @@ pub struct SamplerConfig {
 pub enum UpdateBudget {
     /// Exactly `tasks_per_update` complete tasks. As an agent learns its
     /// tasks get shorter, so its updates hold fewer frames and a frame
-    /// budget takes more (op-bound: about as costly) updates.
+    /// budget takes more (op-bound: about as costly) updates. The value a
+    /// config written before the field existed reads as (those runs
+    /// counted tasks); `configs/bimrl.toml` sets `frames`.
     #[default]
     Tasks,
     /// Complete tasks of about `tasks_per_update` × H+ frames in all (the
@@ -643,12 +645,14 @@ mod tests {
     #[test]
     fn an_update_budget_in_frames_is_tasks_per_update_horizons() {
         use common::sampler::RoundBudget;
+        // The default is the authors' fixed-length rollout: 16 x H+ frames
+        // (H+ = 4 episodes x 80 steps on MultiRoom-N4-S5).
         let cfg = TrainConfig::for_variant("bimrl").expect("defaults");
-        assert_eq!(cfg.sampler.update_budget, UpdateBudget::Tasks);
-        assert_eq!(cfg.round_budget(), RoundBudget::Tasks(64));
+        assert_eq!(cfg.sampler.update_budget, UpdateBudget::Frames);
+        assert_eq!(cfg.round_budget(), RoundBudget::Frames(16 * 320));
         let frames = TrainConfig::resolve(
             "bimrl",
-            Some("[run]\nenv_id = \"MiniGrid-KeyCorridorS3R1-v0\"\n[sampler]\nupdate_budget = \"frames\"\n"),
+            Some("[run]\nenv_id = \"MiniGrid-KeyCorridorS3R1-v0\"\n[sampler]\ntasks_per_update = 64\n"),
         )
         .expect("frames");
         // H+ = 4 episodes x 270 steps.
@@ -657,6 +661,9 @@ mod tests {
             frames.update_size(),
             "tasks of about 69120 frames (64 x H+ 1080)"
         );
+        let tasks = TrainConfig::resolve("bimrl", Some("[sampler]\nupdate_budget = \"tasks\"\n"))
+            .expect("tasks");
+        assert_eq!(tasks.round_budget(), RoundBudget::Tasks(16));
         let err = TrainConfig::resolve("bimrl", Some("[sampler]\nupdate_budget = \"steps\"\n"))
             .expect_err("unknown budget");
         assert!(err.to_string().contains("update_budget"), "{err}");
@@ -667,7 +674,10 @@ mod tests {
             .expect("sampler table")
             .remove("update_budget");
         let back: TrainConfig = toml::Value::Table(old).try_into().expect("old config");
-        assert_eq!(back, cfg);
+        assert_eq!(back.sampler.update_budget, UpdateBudget::Tasks);
+        let mut counted = cfg.clone();
+        counted.sampler.update_budget = UpdateBudget::Tasks;
+        assert_eq!(back, counted);
     }
 
     #[test]

@@ -55,6 +55,7 @@ total_frames = 1_000_000_000
 [sampler]
 num_envs = 4
 tasks_per_update = $3
+update_budget = "tasks"
 [ppo]
 epochs = 1
 minibatches = 1

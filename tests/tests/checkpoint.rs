@@ -17,7 +17,8 @@ fn config(variant: &str) -> TrainConfig {
         variant,
         Some(
             "[run]\nenv_id = \"MiniGrid-Empty-5x5-v0\"\ntotal_frames = 100000\n\
-             [sampler]\nnum_envs = 2\ntasks_per_update = 2\n[ppo]\nminibatches = 1\nepochs = 1\n",
+             [sampler]\nnum_envs = 2\ntasks_per_update = 2\nupdate_budget = \"tasks\"\n\
+             [ppo]\nminibatches = 1\nepochs = 1\n",
         ),
     )
     .expect("config")
