@@ -6,7 +6,7 @@
 # Ctrl-C stops both: the learner finishes its update and checkpoints into
 # the run dir; rerunning resumes from there. Extra arguments go to the
 # learner (e.g. --max-frames 200000, --variant rl2, --run-dir DIR).
-# NUM_ENVS (default 16, the config's sampler.num_envs) sets the actor's batch.
+# NUM_ENVS sets the actor's batch (default: the actor's, the config's sampler.num_envs).
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$BIMRL_ROOT"
@@ -43,7 +43,7 @@ for _ in $(seq 1 240); do
     sleep 0.25
 done
 port=$(sed 's/.*://' "$run_dir/learner.addr")
-"$bin/actor" --learner-addr "http://127.0.0.1:$port" --num-envs "${NUM_ENVS:-16}" \
+"$bin/actor" --learner-addr "http://127.0.0.1:$port" ${NUM_ENVS:+--num-envs "$NUM_ENVS"} \
     2>"$run_dir/actor.log" &
 actor=$!
 echo "[main] learner on port $port, metrics on port $(sed 's/.*://' "$run_dir/metrics.addr"), logs in $run_dir/{learner,actor}.log"

@@ -38,6 +38,16 @@ mod cli {
         }
     }
 
+    /// The actor cannot read the learner's config, so its `--num-envs`
+    /// default repeats `sampler.num_envs`: one round is one update's worth.
+    #[test]
+    fn the_actor_batch_defaults_to_the_configs_env_slots() {
+        let args =
+            actor::Args::try_parse_from(["actor", "--learner-addr", "http://x:1"]).expect("parses");
+        let cfg = learner::config::TrainConfig::for_variant("bimrl").expect("defaults");
+        assert_eq!(args.num_envs, cfg.sampler.num_envs);
+    }
+
     #[test]
     fn learner_rejects_an_unknown_env_listing_the_known_ones() {
         let args = learner::Args::try_parse_from(["learner", "--env", "MiniGrid-Bogus-v0"])
