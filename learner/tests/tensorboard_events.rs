@@ -97,7 +97,7 @@ fn col(header: &[String], name: &str) -> usize {
 fn tiny(frames: u64) -> TrainConfig {
     let text = format!(
         "[run]\nenv_id = \"MiniGrid-Empty-5x5-v0\"\ntotal_frames = {frames}\n[sampler]\nnum_envs = 2\n\
-         tasks_per_update = 2\n[ppo]\nminibatches = 1\nepochs = 1\n[elbo]\nelbo_times = 2\ndecode_times = 2\n\
+         tasks_per_update = 2\nupdate_budget = \"tasks\"\n[ppo]\nminibatches = 1\nepochs = 1\n[elbo]\nelbo_times = 2\ndecode_times = 2\n\
          buffer_tasks_per_minibatch = 0\n[value_prediction]\ntimes = 2\ndecode_times = 2\n\
          [eval]\nevery_updates = 2\ntasks = 2\nfinal_tasks = 2\n"
     );
