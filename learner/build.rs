@@ -32,10 +32,12 @@ fn emit_build_commit() {
     println!("cargo:rustc-env=BIMRL_BUILD_COMMIT={commit}");
 }
 
-/// The workspace paths whose code goes into the learner binary.
-const CODE: [&str; 6] = [
+/// The workspace paths whose code goes into the learner binary (`configs`:
+/// the default and variant configs are compiled in).
+const CODE: [&str; 7] = [
     "learner",
     "common",
+    "configs",
     "minigrid",
     "proto",
     "Cargo.toml",

@@ -10,6 +10,7 @@
 //! Per session (see [`client::run_with_reconnect`]): handshake, build the
 //! model the learner announced in `RunInfo.model_config`, download the
 //! newest weights, then repeat: play one round of `num_envs` whole tasks
+//! (`--num-envs`, else the learner's `sampler.num_envs` from the handshake)
 //! with one set of weights ([`Sampler::run_round`]) on a blocking thread
 //! (libtorch inference is CPU-bound and must not stall the runtime's IO
 //! tasks, which keep reading acks and policy notices) while the session
@@ -48,6 +49,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use common::model::Agent;
 use common::sampler::{Sampler, SeedStream};
+use common::wire::RunInfo;
 use minigrid::lookup;
 use tch::Device;
 use tokio::sync::watch;
@@ -69,10 +71,11 @@ pub struct Args {
     /// Learner address, e.g. http://127.0.0.1:50051 (https://… with --tls-ca).
     #[arg(long)]
     pub learner_addr: String,
-    /// Environments stepped in one batch (= tasks per round); the default
-    /// is the learner config's `sampler.num_envs`, one update's worth.
-    #[arg(long, default_value_t = 16)]
-    pub num_envs: usize,
+    /// Environments stepped in one batch (= tasks per round); default: what
+    /// the learner's handshake says (its config's `sampler.num_envs`, one
+    /// update's worth), or FALLBACK_NUM_ENVS from a learner that says nothing.
+    #[arg(long)]
+    pub num_envs: Option<usize>,
     /// Shared secret the learner requires (also BIMRL_AUTH_TOKEN).
     #[arg(long, env = "BIMRL_AUTH_TOKEN", hide_env_values = true)]
     pub auth_token: Option<String>,
@@ -125,9 +128,24 @@ fn seed_slot(args_seed: Option<u64>, actor_id: &str) -> Result<u64> {
     Ok(h.finish() % SEED_SLOTS)
 }
 
+/// Tasks per round when neither `--num-envs` nor the learner's handshake
+/// gives one (a learner from before the handshake's `num_envs`): the default
+/// config's `sampler.num_envs`.
+pub const FALLBACK_NUM_ENVS: usize = 16;
+
+/// Tasks per round: the actor's own `--num-envs`, else the learner's word.
+pub fn round_size(requested: Option<usize>, run: &RunInfo) -> usize {
+    match (requested, run.num_envs) {
+        (Some(n), _) => n,
+        (None, 0) => FALLBACK_NUM_ENVS,
+        (None, n) => n as usize,
+    }
+}
+
 /// What every session shares.
 struct Shared {
-    num_envs: usize,
+    /// `--num-envs`, if given (else each session takes the handshake's).
+    num_envs: Option<usize>,
     device: Device,
     /// The seed stream's position, carried from one session to the next.
     seeds: Mutex<SeedStream>,
@@ -162,15 +180,16 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         .load_weights_blob(&blob)
         .map_err(|e| incompatible(format!("weights version {version} do not load: {e}")))?;
     let start_seeds = *ctx.seeds.lock().unwrap_or_else(PoisonError::into_inner);
+    let num_envs = round_size(ctx.num_envs, &run);
     let mut sampler = Sampler::new(
         &agent.model,
         spec,
         run.episodes_per_task as usize,
-        ctx.num_envs,
+        num_envs,
         start_seeds,
         ctx.device,
     );
-    tracing::info!(version, env = %run.env_id, model = %run.model_config.preset, "acting");
+    tracing::info!(version, env = %run.env_id, model = %run.model_config.preset, num_envs, "acting");
     let mut stop = ctx.stop.clone();
     let mut last_log = Instant::now();
     let mut unsent: Vec<TaskTrajectory> = Vec::new();
@@ -181,7 +200,6 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         // The next round plays on a blocking thread while this task streams
         // the previous round's tasks, so sending (and waiting for credits)
         // costs the round nothing.
-        let num_envs = ctx.num_envs;
         let cancel = ctx.cancel.clone();
         let round = tokio::task::spawn_blocking(move || {
             let mut tasks = Vec::with_capacity(num_envs);
@@ -272,7 +290,7 @@ async fn send_all(
 /// cancelled within one step and its tasks are dropped; the runtime gives
 /// it a second to leave libtorch.
 pub fn run(args: Args, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<()> {
-    if args.num_envs == 0 {
+    if args.num_envs == Some(0) {
         bail!("--num-envs must be at least 1");
     }
     let device = common::edge::parse_device(&args.device)?;

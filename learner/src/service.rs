@@ -97,6 +97,9 @@ pub struct ServiceConfig {
     /// A trajectory acted with version `v` is STALE unless
     /// `current - max_policy_lag <= v <= current` when it arrives.
     pub max_policy_lag: u64,
+    /// Tasks per round the handshake tells actors to play when they were
+    /// not given `--num-envs` (the config's `sampler.num_envs`).
+    pub actor_num_envs: u32,
     /// Bearer token every ActorLearner RPC must carry; `None` turns auth off.
     pub auth_token: Option<String>,
     /// Limit on one gRPC message in either direction (decoding and
@@ -623,6 +626,7 @@ impl Shared {
             horizon: cfg.horizon,
             policy_version: 0,
             max_policy_lag: cfg.max_policy_lag,
+            num_envs: cfg.actor_num_envs,
         };
         let registry = Arc::new(ActorRegistry {
             actors: Mutex::new(HashMap::new()),

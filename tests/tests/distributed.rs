@@ -38,13 +38,18 @@ fn serial() -> MutexGuard<'static, ()> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
-/// Paths of the freshly built `learner` and `actor`.
+/// Paths of the freshly built `learner` and `actor`, of this test's own
+/// profile (a release test run must not pick up stale release binaries).
 fn binaries() -> &'static (PathBuf, PathBuf) {
     static BUILT: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     BUILT.get_or_init(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut args = vec!["build", "--quiet", "-p", "learner", "-p", "actor"];
+        if !cfg!(debug_assertions) {
+            args.push("--release");
+        }
         let status = Command::new(cargo)
-            .args(["build", "--quiet", "-p", "learner", "-p", "actor"])
+            .args(&args)
             .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
             .status()
             .expect("cargo runs");
@@ -198,13 +203,12 @@ fn learner_args(dir: &Path, port: u16, extra: &[&str]) -> Vec<String> {
     args
 }
 
-/// The actor's command line (without the program name): 4 envs, id `tag`.
+/// The actor's command line (without the program name): id `tag`, and no
+/// `--num-envs` (the learner's handshake gives TINY's 4).
 fn actor_args(port: u16, extra: &[&str], tag: &str) -> Vec<String> {
     let mut args: Vec<String> = [
         "--learner-addr",
         &format!("http://127.0.0.1:{port}"),
-        "--num-envs",
-        "4",
         "--actor-id",
         tag,
     ]
@@ -442,6 +446,14 @@ fn an_actor_trains_the_learner_and_a_killed_actor_is_replaced() {
     }
     let share = metric(&text, "bimrl_learner_time_share{section=\"update\"}");
     assert!(share.is_some_and(|s| s > 0.0 && s <= 1.0), "{share:?}");
+    // Without --num-envs the actor plays rounds of the learner config's
+    // sampler.num_envs, which the handshake carries.
+    let log = std::fs::read_to_string(dir.join("actor-actor-a.log")).expect("actor log");
+    let acting = log
+        .lines()
+        .find(|l| l.contains(" acting "))
+        .unwrap_or_else(|| panic!("no acting line in\n{log}"));
+    assert!(acting.contains("num_envs=4"), "{acting}");
 
     // SIGKILL mid-task: the learner notices, keeps serving, and a new actor
     // takes over.

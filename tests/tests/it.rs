@@ -38,14 +38,35 @@ mod cli {
         }
     }
 
-    /// The actor cannot read the learner's config, so its `--num-envs`
-    /// default repeats `sampler.num_envs`: one round is one update's worth.
+    /// Without `--num-envs` an actor plays rounds of what the learner's
+    /// handshake says (its `sampler.num_envs`: one round is one update's
+    /// worth); a learner that says nothing (0) gets the default config's.
     #[test]
-    fn the_actor_batch_defaults_to_the_configs_env_slots() {
-        let args =
-            actor::Args::try_parse_from(["actor", "--learner-addr", "http://x:1"]).expect("parses");
+    fn the_actor_batch_defaults_to_the_learners_env_slots() {
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["actor", "--learner-addr", "http://x:1"];
+            argv.extend_from_slice(extra);
+            actor::Args::try_parse_from(argv).expect("parses").num_envs
+        };
         let cfg = learner::config::TrainConfig::for_variant("bimrl").expect("defaults");
-        assert_eq!(args.num_envs, cfg.sampler.num_envs);
+        let mut run = common::wire::RunInfo {
+            run_id: "r".into(),
+            protocol_version: common::wire::PROTOCOL_VERSION,
+            model_config: common::model::ModelConfig::bimrl(100),
+            env_id: "MiniGrid-Empty-5x5-v0".into(),
+            episodes_per_task: 4,
+            latent_dim: 8,
+            horizon: 400,
+            policy_version: 0,
+            max_policy_lag: 3,
+            num_envs: 5,
+        };
+        assert_eq!(parse(&[]), None);
+        assert_eq!(actor::round_size(parse(&[]), &run), 5);
+        assert_eq!(actor::round_size(parse(&["--num-envs", "7"]), &run), 7);
+        run.num_envs = 0;
+        assert_eq!(actor::round_size(None, &run), cfg.sampler.num_envs);
+        assert_eq!(actor::FALLBACK_NUM_ENVS, cfg.sampler.num_envs);
     }
 
     #[test]

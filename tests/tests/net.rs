@@ -35,6 +35,7 @@ fn config() -> ServiceConfig {
         latent_dim: 8,
         horizon: 400,
         max_policy_lag: 4,
+        actor_num_envs: 3,
         auth_token: Some(TOKEN.into()),
         max_message_bytes: wire::DEFAULT_MAX_MESSAGE_BYTES,
         initial_credits: DEFAULT_INITIAL_CREDITS,

@@ -150,6 +150,9 @@ pub struct RunInfo {
     pub policy_version: PolicyVersion,
     /// How far behind the learner a trajectory's version may be.
     pub max_policy_lag: u64,
+    /// Tasks per actor round the learner suggests (its `sampler.num_envs`);
+    /// 0 when the learner predates the field.
+    pub num_envs: u32,
 }
 
 impl RunInfo {
@@ -174,6 +177,7 @@ impl From<&RunInfo> for pb::HandshakeReply {
             horizon: run.horizon,
             policy_version: run.policy_version,
             max_policy_lag: run.max_policy_lag,
+            num_envs: run.num_envs,
         }
     }
 }
@@ -217,6 +221,7 @@ impl TryFrom<pb::HandshakeReply> for RunInfo {
             horizon: msg.horizon,
             policy_version: msg.policy_version,
             max_policy_lag: msg.max_policy_lag,
+            num_envs: msg.num_envs,
         })
     }
 }
@@ -309,6 +314,7 @@ pub(crate) mod tests {
             horizon: 400,
             policy_version: 3,
             max_policy_lag: 20,
+            num_envs: 16,
         };
         let msg = pb::HandshakeReply::from(&run);
         assert_eq!(RunInfo::try_from(msg.clone()), Ok(run.clone()));

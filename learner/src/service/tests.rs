@@ -26,6 +26,7 @@ fn config() -> ServiceConfig {
         latent_dim: 8,
         horizon: 400,
         max_policy_lag: 2,
+        actor_num_envs: 3,
         auth_token: None,
         max_message_bytes: wire::DEFAULT_MAX_MESSAGE_BYTES,
         // These tests read the stream's grants one by one: keep them few.
@@ -206,6 +207,10 @@ async fn handshake_replies_with_the_run_and_refuses_another_protocol_version() {
         (4, 8, 400)
     );
     assert_eq!((run.policy_version, run.max_policy_lag), (10, 2));
+    assert_eq!(
+        run.num_envs, 3,
+        "the config's env slots, for actors without --num-envs"
+    );
     assert_eq!(h.metrics.actors_connected(), 1);
 
     let err = client
