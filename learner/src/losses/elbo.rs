@@ -269,7 +269,13 @@ fn reconstruction_over(
     };
     if let Some(pred) = dec.predict_states(&m, &e_s_j, &e_actions) {
         let next = gather(data.next_obs).reshape([p, h, -1]);
-        let err = (pred - &next).square().mean_dim(2, false, Kind::Float); // [P, H]
+        // One fused op and node instead of sub + square (the same bits, and
+        // the same gradient: test below): on a minibatch's [6912, 3, 148]
+        // forward 3.9-4.5 against 7.3-9.8 ms, backward 9.5-10.2 against
+        // 11.6-16.9 ms (torch 2.15, 1 thread, 22 Dec 2026).
+        let err = pred
+            .mse_loss(&next, Reduction::None)
+            .mean_dim(2, false, Kind::Float); // [P, H]
         terms.state = (err * &weights).sum(Kind::Float) / denominator as f64;
     }
     if let Some(logits) = dec.predict_rewards(&m, &e_next, &e_actions) {
@@ -311,6 +317,33 @@ pub fn kl_term(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The state term's fused squared error is `(pred − next)²` to the bit,
+    /// and so is its gradient (both scale by 2 exactly), so the change from
+    /// `square` left every update as it was.
+    #[test]
+    fn the_fused_squared_error_has_squares_bits_and_gradient() {
+        let grads = |fused: bool| {
+            let pred =
+                Tensor::randn([64, 3, 148], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+            let next = Tensor::randn([64, 3, 148], (Kind::Float, Device::Cpu));
+            let weights = Tensor::rand([64, 3], (Kind::Float, Device::Cpu));
+            let err = if fused {
+                pred.mse_loss(&next, Reduction::None)
+            } else {
+                (&pred - &next).square()
+            };
+            let loss = (err.mean_dim(2, false, Kind::Float) * weights).sum(Kind::Float);
+            loss.backward();
+            (err.detach(), pred.grad())
+        };
+        tch::manual_seed(7);
+        let (err_a, grad_a) = grads(false);
+        tch::manual_seed(7);
+        let (err_b, grad_b) = grads(true);
+        assert!(err_a.equal(&err_b), "forward differs");
+        assert!(grad_a.equal(&grad_b), "gradient differs");
+    }
 
     #[test]
     fn gaussian_kl_by_hand() {
