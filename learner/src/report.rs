@@ -332,6 +332,18 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
     for (task, variants) in &by_task {
         let name = short_task(task);
         let _ = writeln!(md, "## {name}\n");
+        if variants.values().all(|runs| not_started(runs)) {
+            let pending: Vec<String> = variants
+                .iter()
+                .map(|(v, runs)| format!("{v} × {}", runs.len()))
+                .collect();
+            let _ = writeln!(
+                md,
+                "No run of this task has started yet ({}).\n",
+                pending.join(", ")
+            );
+            continue;
+        }
         // One colour per method in every figure of the task.
         let colour =
             |v: &str| PALETTE[variants.keys().position(|k| k == v).unwrap_or(0) % PALETTE.len()];
@@ -431,59 +443,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
         );
         for (variant, runs) in variants {
-            let finals: Vec<&(EvalRow, EvalRow)> =
-                runs.iter().filter_map(|r| r.final_eval.as_ref()).collect();
-            let col = |f: &dyn Fn(&(EvalRow, EvalRow)) -> f64| {
-                let xs: Vec<f64> = finals.iter().map(|x| f(x)).collect();
-                fmt_ci(mean_ci(&xs))
-            };
-            let last = |v: &[f64]| v.last().copied().unwrap_or(f64::NAN);
-            let reach = |level: f64| {
-                let hits: Vec<f64> = runs
-                    .iter()
-                    .filter_map(|r| frames_to(&r.curve, level).map(|f| f as f64))
-                    .collect();
-                if hits.is_empty() {
-                    "not reached".to_owned()
-                } else {
-                    format!(
-                        "{:.2}M ({}/{})",
-                        hits.iter().sum::<f64>() / hits.len() as f64 / 1e6,
-                        hits.len(),
-                        runs.len()
-                    )
-                }
-            };
-            // Per run that has started: pending runs have no wall-clock yet.
-            let started = runs.iter().filter(|r| r.wall_s > 0.0).count();
-            let wall: f64 = runs.iter().map(|r| r.wall_s).sum::<f64>() / started.max(1) as f64;
-            let frames: f64 = runs.iter().map(|r| r.frames as f64).sum();
-            let secs: f64 = runs.iter().map(|r| r.wall_s).sum();
-            let budget: u64 = runs.iter().map(|r| r.run.frames).sum();
-            let _ = writeln!(
-                md,
-                "| {variant} | {} ({}) | {:.2}M / {:.2}M | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {} |",
-                runs.len(),
-                finals.len(),
-                frames / 1e6,
-                budget as f64 / 1e6,
-                finals.first().map_or("-".to_owned(), |f| f.0.tasks.to_string()),
-                col(&|f| f.0.returns[0]),
-                col(&|f| last(&f.0.returns)),
-                col(&|f| last(&f.0.success)),
-                col(&|f| last(&f.0.returns) - f.0.returns[0]),
-                col(&|f| last(&f.1.returns)),
-                col(&|f| last(&f.1.success)),
-                reach(0.5),
-                reach(0.9),
-                wall_clock_cell(runs),
-                wall / 60.0,
-                if secs > 0.0 {
-                    format!("{:.0}", frames / secs)
-                } else {
-                    "-".to_owned()
-                },
-            );
+            let _ = writeln!(md, "{}", method_row(variant, runs));
         }
         md.push('\n');
         for runs in variants.values() {
@@ -660,6 +620,77 @@ fn git_commit() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
+/// No frame trained and no evaluation yet in any of these runs.
+fn not_started(runs: &[RunData]) -> bool {
+    runs.iter().all(|r| r.frames == 0 && r.curve.is_empty())
+}
+
+/// One method's row of a task's table; a method none of whose runs has
+/// started says so instead of a row of empty cells.
+fn method_row(variant: &str, runs: &[RunData]) -> String {
+    if not_started(runs) {
+        let budget: u64 = runs.iter().map(|r| r.run.frames).sum();
+        let dashes = ["-"; 12].join(" | ");
+        return format!(
+            "| {variant} | {} (0) | not started ({:.2}M to train) | {dashes} |",
+            runs.len(),
+            budget as f64 / 1e6
+        );
+    }
+    let finals: Vec<&(EvalRow, EvalRow)> =
+        runs.iter().filter_map(|r| r.final_eval.as_ref()).collect();
+    let col = |f: &dyn Fn(&(EvalRow, EvalRow)) -> f64| {
+        let xs: Vec<f64> = finals.iter().map(|x| f(x)).collect();
+        fmt_ci(mean_ci(&xs))
+    };
+    let last = |v: &[f64]| v.last().copied().unwrap_or(f64::NAN);
+    let reach = |level: f64| {
+        let hits: Vec<f64> = runs
+            .iter()
+            .filter_map(|r| frames_to(&r.curve, level).map(|f| f as f64))
+            .collect();
+        if hits.is_empty() {
+            "not reached".to_owned()
+        } else {
+            format!(
+                "{:.2}M ({}/{})",
+                hits.iter().sum::<f64>() / hits.len() as f64 / 1e6,
+                hits.len(),
+                runs.len()
+            )
+        }
+    };
+    // Per run that has started: pending runs have no wall-clock yet.
+    let started = runs.iter().filter(|r| r.wall_s > 0.0).count();
+    let wall: f64 = runs.iter().map(|r| r.wall_s).sum::<f64>() / started.max(1) as f64;
+    let frames: f64 = runs.iter().map(|r| r.frames as f64).sum();
+    let secs: f64 = runs.iter().map(|r| r.wall_s).sum();
+    let budget: u64 = runs.iter().map(|r| r.run.frames).sum();
+    format!(
+            "| {variant} | {} ({}) | {:.2}M / {:.2}M | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {} |",
+            runs.len(),
+            finals.len(),
+            frames / 1e6,
+            budget as f64 / 1e6,
+            finals.first().map_or("-".to_owned(), |f| f.0.tasks.to_string()),
+            col(&|f| f.0.returns[0]),
+            col(&|f| last(&f.0.returns)),
+            col(&|f| last(&f.0.success)),
+            col(&|f| last(&f.0.returns) - f.0.returns[0]),
+            col(&|f| last(&f.1.returns)),
+            col(&|f| last(&f.1.success)),
+            reach(0.5),
+            reach(0.9),
+            wall_clock_cell(runs),
+            wall / 60.0,
+            if secs > 0.0 {
+                format!("{:.0}", frames / secs)
+            } else {
+                "-".to_owned()
+            },
+        )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -739,6 +770,28 @@ mod tests {
         ] {
             assert!(text.contains(part), "{part:?} in {text}");
         }
+    }
+
+    #[test]
+    fn a_method_with_no_started_run_says_so_in_one_row() {
+        let mut pending = data(0, 1, 0.0, 0.0, Vec::new());
+        pending.final_eval = None;
+        pending.frames = 0;
+        pending.wall_s = 0.0;
+        let runs = vec![pending.clone(), pending];
+        let line = method_row("hyperx", &runs);
+        let budget = 2.0 * runs[0].run.frames as f64 / 1e6;
+        assert!(
+            line.starts_with(&format!(
+                "| hyperx | 2 (0) | not started ({budget:.2}M to train) |"
+            )),
+            "{line}"
+        );
+        assert_eq!(line.matches('|').count(), 16, "15 cells: {line}");
+        let started = method_row("bimrl", &[data(0, 1, 0.7, 0.9, vec![row(1000, 0.5, 0.6)])]);
+        assert!(started.starts_with("| bimrl | 1 (1) |"), "{started}");
+        assert_eq!(started.matches('|').count(), 16, "{started}");
+        assert!(!started.contains("not started"), "{started}");
     }
 
     #[test]
