@@ -285,7 +285,7 @@ pub fn run_distributed(
         latent_dim: model_cfg.encoder.latent as u32,
         horizon: cfg.horizon() as u32,
         max_policy_lag: opts.max_policy_lag,
-        actor_num_envs: cfg.sampler.num_envs as u32,
+        actor_num_envs: u32::try_from(cfg.sampler.num_envs).unwrap_or(u32::MAX),
         auth_token: opts.auth_token.clone(),
         max_message_bytes: common::wire::DEFAULT_MAX_MESSAGE_BYTES,
         initial_credits: opts.actor_credits,

@@ -147,6 +147,13 @@ impl ServiceConfig {
                 self.max_actors, self.max_connections
             ));
         }
+        if self.actor_num_envs > wire::MAX_SUGGESTED_NUM_ENVS {
+            return fail(format!(
+                "actor_num_envs = {} is above the {} envs an actor accepts from a handshake",
+                self.actor_num_envs,
+                wire::MAX_SUGGESTED_NUM_ENVS
+            ));
+        }
         if self.initial_credits == 0 {
             return fail("initial_credits must be at least 1".into());
         }

@@ -128,6 +128,10 @@ impl TryFrom<(pb::Trajectory, TrajectoryShape)> for TaskTrajectory {
     }
 }
 
+/// The largest round size a handshake may suggest: an actor builds that many
+/// envs and their batched state up front.
+pub const MAX_SUGGESTED_NUM_ENVS: u32 = 4096;
+
 /// The typed handshake reply: what an actor needs to know about the run
 /// before it can act.
 #[derive(Clone, Debug, PartialEq)]
@@ -203,6 +207,13 @@ impl TryFrom<pb::HandshakeReply> for RunInfo {
                     why: "must be positive",
                 });
             }
+        }
+        if msg.num_envs > MAX_SUGGESTED_NUM_ENVS {
+            return Err(WireError::Invalid {
+                field: "num_envs",
+                value: msg.num_envs.to_string(),
+                why: "must be at most 4096 (an actor allocates its envs at once)",
+            });
         }
         if msg.env_id.is_empty() {
             return Err(WireError::Invalid {
@@ -334,7 +345,7 @@ pub(crate) mod tests {
                 ..
             })
         ));
-        let mut bad = msg;
+        let mut bad = msg.clone();
         bad.horizon = 0;
         assert!(matches!(
             RunInfo::try_from(bad),
@@ -343,5 +354,19 @@ pub(crate) mod tests {
                 ..
             })
         ));
+        // A learner from before the field says 0; a huge suggestion is refused.
+        let mut old = msg.clone();
+        old.num_envs = 0;
+        assert_eq!(RunInfo::try_from(old).map(|r| r.num_envs), Ok(0));
+        let mut most = msg.clone();
+        most.num_envs = MAX_SUGGESTED_NUM_ENVS;
+        assert!(RunInfo::try_from(most).is_ok());
+        let mut bad = msg;
+        bad.num_envs = MAX_SUGGESTED_NUM_ENVS + 1;
+        let err = RunInfo::try_from(bad).expect_err("too many envs");
+        assert!(
+            matches!(err, WireError::Invalid { field: "num_envs", why, .. } if why.contains(&MAX_SUGGESTED_NUM_ENVS.to_string())),
+            "{err}"
+        );
     }
 }

@@ -14,7 +14,7 @@ pub mod convert;
 pub mod fuzz;
 pub mod weights;
 
-pub use convert::{RunInfo, TrajectoryShape, WireError};
+pub use convert::{RunInfo, TrajectoryShape, WireError, MAX_SUGGESTED_NUM_ENVS};
 pub use weights::{WeightsAssembler, WeightsChunks, WeightsError};
 
 /// Generated protobuf messages and the tonic client and server of the

@@ -682,6 +682,10 @@ fn unusable_configs_are_refused_before_binding() {
             auth_token: Some(" ".into()),
             ..config()
         },
+        ServiceConfig {
+            actor_num_envs: common::wire::MAX_SUGGESTED_NUM_ENVS + 1,
+            ..config()
+        },
     ];
     for cfg in cases {
         assert!(
