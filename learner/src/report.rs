@@ -667,28 +667,28 @@ fn method_row(variant: &str, runs: &[RunData]) -> String {
     let secs: f64 = runs.iter().map(|r| r.wall_s).sum();
     let budget: u64 = runs.iter().map(|r| r.run.frames).sum();
     format!(
-            "| {variant} | {} ({}) | {:.2}M / {:.2}M | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {} |",
-            runs.len(),
-            finals.len(),
-            frames / 1e6,
-            budget as f64 / 1e6,
-            finals.first().map_or("-".to_owned(), |f| f.0.tasks.to_string()),
-            col(&|f| f.0.returns[0]),
-            col(&|f| last(&f.0.returns)),
-            col(&|f| last(&f.0.success)),
-            col(&|f| last(&f.0.returns) - f.0.returns[0]),
-            col(&|f| last(&f.1.returns)),
-            col(&|f| last(&f.1.success)),
-            reach(0.5),
-            reach(0.9),
-            wall_clock_cell(runs),
-            wall / 60.0,
-            if secs > 0.0 {
-                format!("{:.0}", frames / secs)
-            } else {
-                "-".to_owned()
-            },
-        )
+        "| {variant} | {} ({}) | {:.2}M / {:.2}M | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} min | {} |",
+        runs.len(),
+        finals.len(),
+        frames / 1e6,
+        budget as f64 / 1e6,
+        finals.first().map_or("-".to_owned(), |f| f.0.tasks.to_string()),
+        col(&|f| f.0.returns[0]),
+        col(&|f| last(&f.0.returns)),
+        col(&|f| last(&f.0.success)),
+        col(&|f| last(&f.0.returns) - f.0.returns[0]),
+        col(&|f| last(&f.1.returns)),
+        col(&|f| last(&f.1.success)),
+        reach(0.5),
+        reach(0.9),
+        wall_clock_cell(runs),
+        wall / 60.0,
+        if secs > 0.0 {
+            format!("{:.0}", frames / secs)
+        } else {
+            "-".to_owned()
+        },
+    )
 }
 
 #[cfg(test)]
