@@ -453,6 +453,27 @@ mod tests {
         (&mask * h_comm + (1.0 - &mask) * h, active)
     }
 
+    /// Uniform values in [-1, 1) from a fixed stream: weights and inputs
+    /// drawn from libtorch's global RNG would differ from run to run, since
+    /// tests on other threads draw from (and seed) it concurrently.
+    fn uniform(rng: &mut minigrid::splitmix::SplitMix64, shape: &[i64]) -> Tensor {
+        let len: i64 = shape.iter().product();
+        let v: Vec<f32> = (0..len)
+            .map(|_| (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0)
+            .collect();
+        Tensor::from_slice(&v).reshape(shape)
+    }
+
+    /// Overwrites every weight of `agent` with `scale` × [`uniform`].
+    fn fill_weights(agent: &Agent, rng: &mut minigrid::splitmix::SplitMix64, scale: f64) {
+        tch::no_grad(|| {
+            for (_, mut v) in agent.vs.variables() {
+                let fill = uniform(rng, &v.size()) * scale;
+                v.copy_(&fill);
+            }
+        });
+    }
+
     fn levels(agent: &Agent) -> Vec<&BrimLevel> {
         let m = &agent.model;
         [&m.world_model, &m.value_predictor, &m.controller]
@@ -474,22 +495,9 @@ mod tests {
                 b.bounded_state = bounded;
             }
             let agent = Agent::new(&cfg, CPU, 3);
-            // Weights and inputs from a fixed stream, not libtorch's global
-            // RNG, which tests on other threads draw from concurrently.
             let mut rng = minigrid::splitmix::SplitMix64::for_seed(1);
-            let mut pattern = |shape: &[i64]| {
-                let len: i64 = shape.iter().product();
-                let v: Vec<f32> = (0..len)
-                    .map(|_| (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0)
-                    .collect();
-                Tensor::from_slice(&v).reshape(shape)
-            };
-            tch::no_grad(|| {
-                for (_, mut v) in agent.vs.variables() {
-                    let fill = pattern(&v.size()) * 0.3;
-                    v.copy_(&fill);
-                }
-            });
+            fill_weights(&agent, &mut rng, 0.3);
+            let mut pattern = |shape: &[i64]| uniform(&mut rng, shape);
             let lv = levels(&agent);
             let n = 5;
             let xs: Vec<Tensor> = lv
@@ -536,11 +544,15 @@ mod tests {
                 b.bounded_state = bounded;
             }
             let agent = Agent::new(&cfg, CPU, 0);
+            // The same weights on every run (a random init once drew a
+            // communication too weak to push the unbounded state out: CI).
+            let mut rng = minigrid::splitmix::SplitMix64::for_seed(7);
+            fill_weights(&agent, &mut rng, 0.3);
             let lv = levels(&agent);
             let n = 4;
             let mut fused = tch::no_grad(|| FusedLevels::new(&lv, n, CPU));
-            // A strong communication (whatever the random init drew): the
-            // residual then surely pushes an unbounded state out of range.
+            // A strong communication: the residual then pushes an unbounded
+            // state out of range.
             fused.comm_out = &fused.comm_out * 10.0;
             let kv = lv[0].cell.input_key + lv[0].cell.input_value;
             let mut h = Tensor::zeros([12, 8, n], (Kind::Float, CPU));

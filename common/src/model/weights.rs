@@ -71,7 +71,15 @@ pub struct Agent {
 
 impl Agent {
     /// A freshly initialised agent; the same seed gives the same weights.
+    ///
+    /// The initialisers draw from libtorch's one global generator, so two
+    /// agents built at once on different threads (tests do) would interleave
+    /// their draws; the lock keeps each seed-then-init sequence whole. Draws
+    /// made elsewhere on other threads meanwhile can still interleave.
     pub fn new(cfg: &ModelConfig, device: Device, seed: i64) -> Agent {
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        // A panic inside another init leaves no state behind worth refusing.
+        let _init = INIT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
         tch::manual_seed(seed);
         let vs = nn::VarStore::new(device);
         let model = Model::new(vs.root(), cfg);
