@@ -318,6 +318,16 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
              default window, where one actor's tasks are 3 versions old).\n"
         );
     }
+    let arms = arm_lines(&spec);
+    if !arms.is_empty() {
+        let _ = writeln!(
+            md,
+            "A method named `VARIANT+ARM` is that variant trained under the arm's settings, \
+             merged over the study's (its group in the spec); everything else is as for the \
+             variant:\n\n{}\n",
+            arms.join("\n")
+        );
+    }
     let all: Vec<&RunData> = by_task
         .values()
         .flat_map(|v| v.values())
@@ -464,6 +474,43 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
     Ok(())
 }
 
+/// One list item per treatment arm of the spec: its name and its settings
+/// as `section.key = value`.
+fn arm_lines(spec: &StudySpec) -> Vec<String> {
+    fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<String>) {
+        for (k, v) in table {
+            let key = if prefix.is_empty() {
+                k.clone()
+            } else {
+                format!("{prefix}.{k}")
+            };
+            match v {
+                toml::Value::Table(t) => flatten(&key, t, out),
+                other => out.push(format!("`{key} = {other}`")),
+            }
+        }
+    }
+    let mut lines = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    for group in &spec.group {
+        let Some(arm) = &group.arm else { continue };
+        if !seen.insert(arm.clone()) {
+            continue;
+        }
+        let mut settings = Vec::new();
+        if let Some(t) = &group.overrides {
+            flatten("", t, &mut settings);
+        }
+        let settings = if settings.is_empty() {
+            "no setting changed".to_string()
+        } else {
+            settings.join(", ")
+        };
+        lines.push(format!("- `+{arm}`: {settings}"));
+    }
+    lines
+}
+
 /// For a distributed method (`VARIANT-grpc-…`) with a finished run: how its
 /// final greedy episode-4 return and success and its frames to success 0.5
 /// and 0.9 compare with the range of the same variant's finished
@@ -475,7 +522,7 @@ fn agreement(runs: &[RunData], variants: &BTreeMap<String, Vec<RunData>>) -> Opt
         return None;
     }
     let base: Vec<&RunData> = variants
-        .get(&first.run.variant)?
+        .get(&first.run.in_process_method())?
         .iter()
         .filter(|r| r.final_eval.is_some())
         .collect();
@@ -554,7 +601,7 @@ fn agreement(runs: &[RunData], variants: &BTreeMap<String, Vec<RunData>>) -> Opt
     Some(format!(
         "**{} against {}'s {} in-process seeds** (their range): {}; inside on {inside} of {compared}.",
         first.run.method(),
-        first.run.variant,
+        first.run.in_process_method(),
         base.len(),
         parts.join(", ")
     ))
@@ -716,6 +763,7 @@ mod tests {
                 frames: 1000,
                 actors,
                 max_policy_lag: None,
+                arm: None,
             },
             curve,
             final_eval: Some((row(1000, r4, s4), row(1000, r4, s4))),
@@ -792,6 +840,25 @@ mod tests {
         assert!(started.starts_with("| bimrl | 1 (1) |"), "{started}");
         assert_eq!(started.matches('|').count(), 16, "{started}");
         assert!(!started.contains("not started"), "{started}");
+    }
+
+    #[test]
+    fn each_arm_is_listed_once_with_its_settings() {
+        let spec = StudySpec::parse(
+            "name = \"t\"\nout_dir = \"o\"\nframes = 10\n\
+             [[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"bimrl\"]\nseeds = [1]\n\
+             [[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"bimrl\"]\nseeds = [1]\n\
+             arm = \"free\"\n[group.overrides.memory_loss]\nhebb_l2 = 0.0\n\
+             [group.overrides.optim]\nhebb_lr_step = 1000\n\
+             [[group]]\ntasks = [\"MiniGrid-DoorKey-5x5-v0\"]\nvariants = [\"bimrl\"]\nseeds = [2]\n\
+             arm = \"free\"\n[group.overrides.memory_loss]\nhebb_l2 = 0.0\n\
+             [group.overrides.optim]\nhebb_lr_step = 1000\n",
+        )
+        .expect("spec");
+        assert_eq!(
+            arm_lines(&spec),
+            ["- `+free`: `memory_loss.hebb_l2 = 0.0`, `optim.hebb_lr_step = 1000`"]
+        );
     }
 
     #[test]

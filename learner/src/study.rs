@@ -46,6 +46,14 @@ pub struct StudyGroup {
     /// learner's). 0 trains only on tasks acted by the current weights, as
     /// in-process runs do; the run's method gains `-lagK`.
     pub max_policy_lag: Option<u64>,
+    /// The name of a treatment arm: this group's runs train under
+    /// `overrides` (merged over the study's) and are their own method,
+    /// `VARIANT+ARM`, with their own run dirs, beside the plain variant's
+    /// runs in the same figures and tables.
+    pub arm: Option<String>,
+    /// The arm's training-config TOML table (needs `arm`: runs under other
+    /// settings must not share a run dir with the plain variant's).
+    pub overrides: Option<toml::Table>,
 }
 
 /// A study spec (TOML).
@@ -90,17 +98,29 @@ pub struct StudyRun {
     pub actors: usize,
     /// The distributed learner's `--max-policy-lag`, when the group sets it.
     pub max_policy_lag: Option<u64>,
+    /// The group's treatment arm (`StudyGroup::arm`).
+    pub arm: Option<String>,
 }
 
 impl StudyRun {
-    /// What the report and the `--variants` filter call it: the variant, or
-    /// for a distributed run `VARIANT-grpc-Nactor(s)`, `-lagK` added when
-    /// the group sets the policy-lag window.
+    /// The in-process method this run is a variant of: the variant, or
+    /// `VARIANT+ARM` for an arm's run.
+    pub fn in_process_method(&self) -> String {
+        match &self.arm {
+            Some(arm) => format!("{}+{arm}", self.variant),
+            None => self.variant.clone(),
+        }
+    }
+
+    /// What the report and the `--variants` filter call it: the in-process
+    /// method, or for a distributed run `METHOD-grpc-Nactor(s)`, `-lagK`
+    /// added when the group sets the policy-lag window.
     pub fn method(&self) -> String {
+        let method = self.in_process_method();
         let base = match self.actors {
-            0 => return self.variant.clone(),
-            1 => format!("{}-grpc-1actor", self.variant),
-            n => format!("{}-grpc-{n}actors", self.variant),
+            0 => return method,
+            1 => format!("{method}-grpc-1actor"),
+            n => format!("{method}-grpc-{n}actors"),
         };
         match self.max_policy_lag {
             Some(lag) => format!("{base}-lag{lag}"),
@@ -193,6 +213,31 @@ impl StudySpec {
                     );
                 }
             }
+            match (&group.arm, &group.overrides) {
+                (None, Some(_)) => bail!(
+                    "group[{g}].overrides is set without an `arm`: runs under other settings \
+                     need a name of their own (their method and run dirs are VARIANT+ARM)"
+                ),
+                (Some(arm), _) => {
+                    let ok = |c: char| c.is_ascii_alphanumeric() || c == '-' || c == '_';
+                    if arm.is_empty() || !arm.chars().all(ok) {
+                        bail!(
+                            "group[{g}].arm = {arm:?}: an arm is named with letters, digits, \
+                             '-' and '_' (it becomes part of run-dir names)"
+                        );
+                    }
+                    let first = self.group.iter().position(|o| o.arm.as_ref() == Some(arm));
+                    if let Some(f) = first.filter(|&f| f != g) {
+                        if self.group[f].overrides != group.overrides {
+                            bail!(
+                                "group[{g}].arm = {arm:?} has other overrides than \
+                                 group[{f}] of the same arm: one arm, one config"
+                            );
+                        }
+                    }
+                }
+                (None, None) => {}
+            }
         }
         // Every run's full config must resolve (overrides included).
         for run in self.runs() {
@@ -212,7 +257,15 @@ impl StudySpec {
                     for &seed in &group.seeds {
                         let actors = group.actors.unwrap_or(0);
                         let lag = group.max_policy_lag;
-                        let key = (task.clone(), variant.clone(), seed, actors, lag);
+                        let arm = group.arm.clone();
+                        let key = (
+                            task.clone(),
+                            variant.clone(),
+                            seed,
+                            actors,
+                            lag,
+                            arm.clone(),
+                        );
                         if set.insert(key) {
                             out.push(StudyRun {
                                 task: task.clone(),
@@ -221,6 +274,7 @@ impl StudySpec {
                                 frames: group.frames.unwrap_or(self.frames),
                                 actors,
                                 max_policy_lag: lag,
+                                arm,
                             });
                         }
                     }
@@ -230,10 +284,19 @@ impl StudySpec {
         out
     }
 
-    /// The `--config` TOML of one run: the study's overrides, then its env,
-    /// seed, budget and evaluation settings.
+    /// The `--config` TOML of one run: the study's overrides, its arm's
+    /// over them, then its env, seed, budget and evaluation settings.
     pub fn run_config(&self, run: &StudyRun) -> String {
         let mut table = self.overrides.clone().unwrap_or_default();
+        let arm_overrides = run.arm.as_ref().and_then(|arm| {
+            self.group
+                .iter()
+                .find(|g| g.arm.as_ref() == Some(arm))
+                .and_then(|g| g.overrides.as_ref())
+        });
+        if let Some(over) = arm_overrides {
+            merge_tables(&mut table, over);
+        }
         let section = |table: &mut toml::Table, name: &str| -> toml::Table {
             table
                 .remove(name)
@@ -259,6 +322,18 @@ impl StudySpec {
         }
         table.insert("eval".into(), e.into());
         toml::to_string(&table).expect("a TOML table serialises")
+    }
+}
+
+/// Merges `over` into `base`: tables key by key, any other value replaced.
+fn merge_tables(base: &mut toml::Table, over: &toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            _ => {
+                base.insert(key.clone(), value.clone());
+            }
+        }
     }
 }
 
@@ -770,6 +845,74 @@ epochs = 1
         assert_eq!(picked[0].actors, 1);
         let rl2 = only("rl2").select(runs).expect("rl2");
         assert!(rl2.iter().all(|r| r.actors == 0), "{rl2:?}");
+    }
+
+    #[test]
+    fn an_arm_is_its_own_method_and_dir_under_its_overrides_merged_over_the_studys() {
+        let text = format!(
+            "{SPEC}[[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"bimrl\"]\n\
+             seeds = [1, 2]\narm = \"no-hebb-penalty\"\n\
+             [group.overrides.memory_loss]\nhebb_l2 = 0.0\n\
+             [group.overrides.ppo]\nclip = 0.3\n"
+        );
+        let spec = StudySpec::parse(&text).expect("valid");
+        let runs = spec.runs();
+        assert_eq!(runs.len(), 11, "9 + the arm's two seeds beside bimrl's");
+        let arm: Vec<&StudyRun> = runs.iter().filter(|r| r.arm.is_some()).collect();
+        assert_eq!(arm.len(), 2);
+        assert_eq!(arm[0].method(), "bimrl+no-hebb-penalty");
+        assert_eq!(
+            arm[0].dir(Path::new("o")),
+            Path::new("o/MiniGrid-Empty-5x5-v0/bimrl+no-hebb-penalty/seed-1")
+        );
+        let cfg = TrainConfig::resolve("bimrl", Some(&spec.run_config(arm[0]))).expect("cfg");
+        // The arm's keys replace, the study's other keys of a section stay.
+        assert_eq!(cfg.memory_loss.hebb_l2, 0.0);
+        assert_eq!((cfg.ppo.clip, cfg.ppo.epochs), (0.3, 1));
+        let plain = runs
+            .iter()
+            .find(|r| r.arm.is_none() && r.variant == "bimrl" && r.seed == 1)
+            .expect("plain bimrl");
+        let cfg = TrainConfig::resolve("bimrl", Some(&spec.run_config(plain))).expect("cfg");
+        assert!(
+            cfg.memory_loss.hebb_l2 > 0.0,
+            "the plain runs keep the default"
+        );
+        assert_eq!(cfg.ppo.epochs, 1);
+        let picked = RunFilter {
+            variants: vec!["bimrl+no-hebb-penalty".into()],
+            ..RunFilter::default()
+        }
+        .select(runs)
+        .expect("the arm's runs");
+        assert_eq!(picked.len(), 2);
+    }
+
+    #[test]
+    fn an_arm_is_refused_unnamed_misnamed_or_with_two_configs() {
+        let group = |extra: &str| {
+            format!(
+                "{SPEC}[[group]]\ntasks = [\"MiniGrid-Empty-5x5-v0\"]\nvariants = [\"rl2\"]\n\
+                 seeds = [1]\n{extra}"
+            )
+        };
+        let err = |text: &str| format!("{:#}", StudySpec::parse(text).unwrap_err());
+        let e = err(&group("[group.overrides.ppo]\nepochs = 3\n"));
+        assert!(e.contains("group[2].overrides") && e.contains("arm"), "{e}");
+        let e = err(&group("arm = \"a/b\"\n"));
+        assert!(e.contains("group[2].arm"), "{e}");
+        let e = err(&group("arm = \"\"\n"));
+        assert!(e.contains("group[2].arm"), "{e}");
+        let two = format!(
+            "{}[[group]]\ntasks = [\"MiniGrid-DoorKey-5x5-v0\"]\nvariants = [\"rl2\"]\n\
+             seeds = [1]\narm = \"x\"\n[group.overrides.ppo]\nepochs = 4\n",
+            group("arm = \"x\"\n[group.overrides.ppo]\nepochs = 3\n")
+        );
+        let e = err(&two);
+        assert!(e.contains("group[3].arm") && e.contains("group[2]"), "{e}");
+        // A bad key inside an arm's overrides is refused like the study's.
+        let e = err(&group("arm = \"y\"\n[group.overrides.ppo]\nepoch = 3\n"));
+        assert!(e.contains("rl2+y"), "{e}");
     }
 
     #[test]

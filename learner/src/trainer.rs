@@ -107,11 +107,15 @@ pub const STAT_COLUMNS: [(&str, &str); 44] = [
     ("share_memory_retrieval", "share/memory_retrieval"),
 ];
 
-/// Loss-term shares that [`STAT_COLUMNS`] leaves out for width; they are
-/// appended after it.
-const EXTRA_SHARE_COLUMNS: [(&str, &str); 2] = [
+/// Columns added after [`STAT_COLUMNS`] was fixed (two loss-term shares, the
+/// Hebbian meta-parameters' norms and learning rate); appended after it, so
+/// a run dir from an older build migrates by adding them as NaN.
+const EXTRA_COLUMNS: [(&str, &str); 5] = [
     ("share_hebb_l2", "share/hebb_l2"),
     ("share_rnd", "share/rnd"),
+    ("hebb_meta_a_norm", "memory/hebb_meta_a_norm"),
+    ("hebb_meta_b_norm", "memory/hebb_meta_b_norm"),
+    ("lr_hebb", "optim/lr_hebb"),
 ];
 
 /// The header of `metrics.csv`: run columns, evaluation columns, then
@@ -132,7 +136,7 @@ pub fn csv_header() -> String {
         "eval_gain_ep4_ep1",
     ];
     cols.extend(STAT_COLUMNS.iter().map(|(c, _)| *c));
-    cols.extend(EXTRA_SHARE_COLUMNS.iter().map(|(c, _)| *c));
+    cols.extend(EXTRA_COLUMNS.iter().map(|(c, _)| *c));
     cols.join(",")
 }
 
@@ -142,7 +146,7 @@ pub fn csv_header() -> String {
 pub fn diagnostic_values(stats: &UpdateStats) -> Vec<(&'static str, f64)> {
     STAT_COLUMNS
         .iter()
-        .chain(EXTRA_SHARE_COLUMNS.iter())
+        .chain(EXTRA_COLUMNS.iter())
         .filter(|(_, key)| !key.starts_with("losses/"))
         .filter_map(|(col, key)| stats.get(*key).map(|v| (*col, *v)))
         .collect()
@@ -345,7 +349,7 @@ pub fn write_csv_row(
             .unwrap_or(f64::NAN),
         er(last) - er(0),
     );
-    for (_, key) in STAT_COLUMNS.iter().chain(EXTRA_SHARE_COLUMNS.iter()) {
+    for (_, key) in STAT_COLUMNS.iter().chain(EXTRA_COLUMNS.iter()) {
         let v = stats.get(*key).copied().unwrap_or(f64::NAN);
         // Six significant digits: losses span 1e-6 .. 1e3, rates 1e-7 .. 1e-3.
         row.push_str(&format!(",{v:.6e}"));

@@ -585,6 +585,21 @@ impl Learner {
         }
         stats.insert("optim/lr_policy", self.opt.lr(GROUP_POLICY));
         stats.insert("optim/lr_model", self.opt.lr(GROUP_MODEL));
+        if let Some(mem) = self
+            .agent
+            .model
+            .memory
+            .as_ref()
+            .filter(|m| m.hebbian_enabled())
+        {
+            // The Hebbian write is A- and B-scaled: when they shrink, the
+            // matrix stays empty whatever the events (the penalty and the
+            // StepLR on this group are the suspects, docs/results-authors-rate.md).
+            let (a, b) = (&mem.hebbian.a, &mem.hebbian.b);
+            stats.insert("memory/hebb_meta_a_norm", a.norm().double_value(&[]));
+            stats.insert("memory/hebb_meta_b_norm", b.norm().double_value(&[]));
+            stats.insert("optim/lr_hebb", self.opt.lr(GROUP_HEBB_META));
+        }
         stats.insert("guard/skipped_total", self.skipped_total() as f64);
         stats.insert("batch/tasks", tasks.len() as f64);
         stats.insert("batch/fill", batch.layout.fill());
@@ -1577,10 +1592,15 @@ mod tests {
                 "clipfrac_lag/0",
                 "optim/lr_policy",
                 "optim/lr_model",
+                "optim/lr_hebb",
+                "memory/hebb_meta_a_norm",
+                "memory/hebb_meta_b_norm",
                 "guard/skipped_total",
             ] {
                 assert!(stats.contains_key(key), "update {u}: no {key}");
             }
+            let a = stats["memory/hebb_meta_a_norm"];
+            assert!(a.is_finite() && a > 0.0, "update {u}: |A| {a}");
             let w = stats["memory/hebb_w_max_abs"];
             assert!(w <= 1.0, "update {u}: |W| {w}");
             let att = stats["memory/hebb_attention"];
