@@ -453,14 +453,11 @@ impl Learner {
             .collect();
         let total_bonus: f64 = bonus.iter().flatten().map(|&b| f64::from(b).abs()).sum();
         let total: f64 = shaped.iter().flatten().map(|&x| f64::from(x).abs()).sum();
-        stats.insert(
-            "reward/bonus_share",
-            if total > 0.0 {
-                total_bonus / total
-            } else {
-                f64::NAN
-            },
-        );
+        // Unmeasured (absent, NaN in metrics.csv) when the batch holds no
+        // reward at all: a bonus-free variant's batch of failed tasks.
+        if total > 0.0 {
+            stats.insert("reward/bonus_share", total_bonus / total);
+        }
         shaped
     }
 
