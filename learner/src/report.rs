@@ -355,14 +355,35 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             continue;
         }
         // One colour per method in every figure of the task.
+        // Methods with data take the first colours, so that they stay distinct
+        // while the palette has room, whatever the grid still plans.
+        let mut order: Vec<&String> = variants
+            .iter()
+            .filter(|(_, runs)| runs.iter().any(|r| !r.curve.is_empty()))
+            .map(|(v, _)| v)
+            .collect();
+        for v in variants.keys() {
+            if !order.contains(&v) {
+                order.push(v);
+            }
+        }
         let colour =
-            |v: &str| PALETTE[variants.keys().position(|k| k == v).unwrap_or(0) % PALETTE.len()];
-        let main: Vec<&String> = variants
-            .keys()
+            |v: &str| PALETTE[order.iter().position(|k| *k == v).unwrap_or(0) % PALETTE.len()];
+        // Figures draw the methods with data (the table lists the others).
+        let drawn = order.len().min(
+            variants
+                .values()
+                .filter(|runs| runs.iter().any(|r| !r.curve.is_empty()))
+                .count(),
+        );
+        let main: Vec<&String> = order[..drawn]
+            .iter()
+            .copied()
             .filter(|v| !v.starts_with("bimrl-no-"))
             .collect();
-        let ablations: Vec<&String> = variants
-            .keys()
+        let ablations: Vec<&String> = order[..drawn]
+            .iter()
+            .copied()
             .filter(|v| v.as_str() == "bimrl" || v.starts_with("bimrl-no-"))
             .collect();
         for (kind, set) in [("methods", &main), ("ablations", &ablations)] {
