@@ -344,17 +344,20 @@ pub enum TrainConfigError {
 
 fn merge(base: &mut toml::Value, over: toml::Value) {
     match (base, over) {
-        (toml::Value::Table(b), toml::Value::Table(o)) => {
-            for (k, v) in o {
-                match b.get_mut(&k) {
-                    Some(existing) => merge(existing, v),
-                    None => {
-                        b.insert(k, v);
-                    }
-                }
+        (toml::Value::Table(b), toml::Value::Table(o)) => merge_tables(b, o),
+        (b, o) => *b = o,
+    }
+}
+
+/// Merges `over` into `base`: tables key by key, any other value replaced.
+pub(crate) fn merge_tables(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match base.get_mut(&k) {
+            Some(existing) => merge(existing, v),
+            None => {
+                base.insert(k, v);
             }
         }
-        (b, o) => *b = o,
     }
 }
 

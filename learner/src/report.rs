@@ -354,34 +354,21 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             );
             continue;
         }
-        // One colour per method in every figure of the task.
-        // Methods with data take the first colours, so that they stay distinct
-        // while the palette has room, whatever the grid still plans.
-        let mut order: Vec<&String> = variants
-            .iter()
-            .filter(|(_, runs)| runs.iter().any(|r| !r.curve.is_empty()))
-            .map(|(v, _)| v)
-            .collect();
-        for v in variants.keys() {
-            if !order.contains(&v) {
-                order.push(v);
-            }
-        }
+        // Figures draw the methods with data (the table lists the others).
+        // One colour per method in every figure of the task, those with data
+        // first, so that they stay distinct while the palette has room.
+        let (drawn, rest): (Vec<&String>, Vec<&String>) = variants
+            .keys()
+            .partition(|v| variants[*v].iter().any(|r| !r.curve.is_empty()));
+        let order: Vec<&String> = drawn.iter().chain(&rest).copied().collect();
         let colour =
             |v: &str| PALETTE[order.iter().position(|k| *k == v).unwrap_or(0) % PALETTE.len()];
-        // Figures draw the methods with data (the table lists the others).
-        let drawn = order.len().min(
-            variants
-                .values()
-                .filter(|runs| runs.iter().any(|r| !r.curve.is_empty()))
-                .count(),
-        );
-        let main: Vec<&String> = order[..drawn]
+        let main: Vec<&String> = drawn
             .iter()
             .copied()
             .filter(|v| !v.starts_with("bimrl-no-"))
             .collect();
-        let ablations: Vec<&String> = order[..drawn]
+        let ablations: Vec<&String> = drawn
             .iter()
             .copied()
             .filter(|v| v.as_str() == "bimrl" || v.starts_with("bimrl-no-"))
@@ -398,9 +385,6 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                     format!("{v} (n={with_data})")
                 })
                 .collect();
-            if !variants.values().flatten().any(|r| !r.curve.is_empty()) {
-                continue;
-            }
             let mut series = Vec::new();
             for (i, v) in set.iter().enumerate() {
                 let runs: Vec<&RunData> = variants[*v].iter().collect();

@@ -295,7 +295,7 @@ impl StudySpec {
                 .and_then(|g| g.overrides.as_ref())
         });
         if let Some(over) = arm_overrides {
-            merge_tables(&mut table, over);
+            crate::config::merge_tables(&mut table, over.clone());
         }
         let section = |table: &mut toml::Table, name: &str| -> toml::Table {
             table
@@ -322,18 +322,6 @@ impl StudySpec {
         }
         table.insert("eval".into(), e.into());
         toml::to_string(&table).expect("a TOML table serialises")
-    }
-}
-
-/// Merges `over` into `base`: tables key by key, any other value replaced.
-fn merge_tables(base: &mut toml::Table, over: &toml::Table) {
-    for (key, value) in over {
-        match (base.get_mut(key), value) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
-            _ => {
-                base.insert(key.clone(), value.clone());
-            }
-        }
     }
 }
 
