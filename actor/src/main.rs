@@ -4,6 +4,8 @@
 use clap::Parser;
 
 fn main() {
+    // First, while this is the only thread and before any tensor exists.
+    common::edge::enable_huge_pages();
     common::edge::init_tracing();
     let args = actor::Args::parse();
     let with_parent = args.exit_with_parent;

@@ -1,5 +1,6 @@
 //! What both binaries do at their edges, written once: turning a `--device`
-//! name into a libtorch device, installing the `tracing` subscriber, writing
+//! name into a libtorch device, turning on huge pages for libtorch's large
+//! tensors, installing the `tracing` subscriber, writing
 //! to stdout ([`outln!`](crate::outln): a closed pipe ends the process
 //! quietly, as SIGPIPE would, instead of `println!`'s panic), and waiting for
 //! the signals that ask a process to stop. The libraries take a
@@ -36,6 +37,33 @@ pub fn parse_device(name: &str) -> Result<Device, DeviceError> {
         Ok(Device::Cuda(index))
     } else {
         Err(DeviceError::NoCuda(name.to_owned()))
+    }
+}
+
+/// libtorch's switch (c10's CPU allocator) for transparent huge pages: with
+/// it, an allocation of 2 MiB or more is 2 MiB-aligned and
+/// `madvise(MADV_HUGEPAGE)`d, so a large tensor faults in 2 MiB pages, not
+/// 4 KiB ones.
+pub const HUGE_PAGES_VAR: &str = "THP_MEM_ALLOC_ENABLE";
+
+/// The value [`enable_huge_pages`] gives [`HUGE_PAGES_VAR`] when it is
+/// `current`: on (`1`) unless the environment already says (`0` keeps it
+/// off, for a comparison or a kernel where huge pages misbehave).
+pub fn huge_pages_setting(current: Option<&std::ffi::OsStr>) -> Option<&'static str> {
+    current.is_none().then_some("1")
+}
+
+/// Turns libtorch's huge pages on unless the environment decided. The
+/// update's large, short-lived tensors (a recompute's attention scores are
+/// ~28 MB a chunk on KeyCorridorS3R1) are mapped afresh each time — always
+/// under the study's pinned mmap threshold — and page faults were 15 % of a
+/// learner's CPU time there (docs/performance.md, "Huge pages"). Child
+/// processes inherit the setting. Call it first in `main`, before any thread
+/// or tensor exists: c10 reads the variable once, at its first allocation,
+/// and changing the environment beside other threads is not safe.
+pub fn enable_huge_pages() {
+    if let Some(value) = huge_pages_setting(std::env::var_os(HUGE_PAGES_VAR).as_deref()) {
+        std::env::set_var(HUGE_PAGES_VAR, value);
     }
 }
 
@@ -168,6 +196,14 @@ pub async fn exit_on_another_signal(first: Instant, message: &'static str, code:
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn huge_pages_go_on_unless_the_environment_decided() {
+        use std::ffi::OsStr;
+        assert_eq!(huge_pages_setting(None), Some("1"));
+        assert_eq!(huge_pages_setting(Some(OsStr::new("0"))), None);
+        assert_eq!(huge_pages_setting(Some(OsStr::new("1"))), None);
+    }
 
     #[test]
     fn device_names_parse_or_say_what_is_wrong() {

@@ -143,6 +143,9 @@ fn frames_of(tasks: &[TaskTrajectory]) -> usize {
 }
 
 fn main() -> Result<()> {
+    // As the binaries do (`THP_MEM_ALLOC_ENABLE=0` in the environment
+    // profiles without huge pages).
+    common::edge::enable_huge_pages();
     let args = parse_args()?;
     tch::set_num_threads(1);
     let cfg = match &args.checkpoint {
@@ -186,7 +189,7 @@ fn main() -> Result<()> {
     );
     sampler.newness_k = cfg.sampler.newness_k;
     println!(
-        "update profile: {} on {}, {} per update, {} epochs x {} minibatches, {} update thread(s), {} timed updates, tasks {}",
+        "update profile: {} on {}, {} per update, {} epochs x {} minibatches, {} update thread(s), {} timed updates, tasks {}, {}={}",
         cfg.run.variant,
         cfg.run.env_id,
         cfg.update_size(),
@@ -194,7 +197,9 @@ fn main() -> Result<()> {
         cfg.ppo.minibatches,
         cfg.run.update_threads,
         args.updates,
-        if args.pack { "packed into lanes" } else { "one per lane" }
+        if args.pack { "packed into lanes" } else { "one per lane" },
+        common::edge::HUGE_PAGES_VAR,
+        std::env::var(common::edge::HUGE_PAGES_VAR).unwrap_or_default()
     );
     let params = |vs: &tch::nn::VarStore| -> i64 {
         vs.trainable_variables()

@@ -6,6 +6,8 @@ use std::time::Instant;
 use clap::Parser;
 
 fn main() {
+    // First, while this is the only thread and before any tensor exists.
+    common::edge::enable_huge_pages();
     common::edge::init_tracing();
     let args = learner::Args::parse();
     // SIGINT/SIGTERM stop a serving learner after the update in progress and

@@ -33,13 +33,18 @@ const MMAP_THRESHOLD: &str = "MALLOC_MMAP_THRESHOLD_";
 /// own environment sets it (then the children inherit that). glibc's
 /// threshold is dynamic: once a large block is freed it rises (to 32 MiB),
 /// so the update's big, short-lived tensors come from the heap, which
-/// fragments and keeps its high-water mark; pinned at 128 KiB they are
+/// fragments and keeps its high-water mark; pinned, the blocks above it are
 /// mapped and unmapped, and returned to the system. On KeyCorridorS3R2 a
-/// VariBAD+BeBold run peaked at 1.97 GiB with it against 2.39 GiB without,
-/// 2 % slower (docs/performance.md, "The allocator's high-water
-/// mark"). The soak drill pins it for the same reason.
+/// VariBAD+BeBold run peaked at 1.97 GiB pinned at 128 KiB against
+/// 2.39 GiB unpinned, and a HyperX run at 1.82 GiB pinned at 4 MiB against
+/// 1.80 at 128 KiB. The pin is 2 MiB, where libtorch's huge pages start
+/// ([`common::edge::enable_huge_pages`]): every mapped tensor faults in
+/// 2 MiB pages, and the many smaller ones, which at 128 KiB were mapped and
+/// faulted in 4 KiB pages each time, stay in the heap (page faults fell
+/// from ~14 % of an N4-S5 learner's CPU time to ~4 %; docs/performance.md,
+/// "Huge pages"). The soak drill pins 128 KiB for its own RSS-floor test.
 fn learner_allocator_env(set_by_user: bool) -> Option<(&'static str, &'static str)> {
-    (!set_by_user).then_some((MMAP_THRESHOLD, "131072"))
+    (!set_by_user).then_some((MMAP_THRESHOLD, "2097152"))
 }
 
 /// The binaries a study starts.
@@ -296,7 +301,7 @@ mod tests {
     fn learners_pin_the_mmap_threshold_unless_the_user_set_it() {
         assert_eq!(
             learner_allocator_env(false),
-            Some(("MALLOC_MMAP_THRESHOLD_", "131072"))
+            Some(("MALLOC_MMAP_THRESHOLD_", "2097152"))
         );
         assert_eq!(learner_allocator_env(true), None);
     }
