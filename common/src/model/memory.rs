@@ -72,6 +72,32 @@ impl MemoryState {
         self.hebb_written = &self.hebb_written * keep;
     }
 
+    /// `reset_episode` in place, touching only the first `span` slots: for
+    /// a state no one else holds, in a pass without a graph. Every slot at
+    /// or past an env's `len` is zero (writes go to slot `len`, resets zero
+    /// the rest), so with `span` at least the longest `len` this equals the
+    /// full reset without rewriting the capacity's empty tail each time.
+    pub fn reset_episode_in_place(&mut self, keep: &Tensor, span: i64) {
+        let k3 = keep.reshape([-1, 1, 1]);
+        for t in [
+            &mut self.epi_keys,
+            &mut self.epi_values,
+            &mut self.hebb_keys,
+            &mut self.hebb_values,
+        ] {
+            let _ = t.narrow(1, 0, span).g_mul_(&k3);
+        }
+        let _ = self.refs.narrow(1, 0, span).g_mul_(&keep.reshape([-1, 1]));
+        let _ = self.len.g_mul_(keep);
+    }
+
+    /// `reset_task` in place (as `reset_episode_in_place`).
+    pub fn reset_task_in_place(&mut self, keep: &Tensor, span: i64) {
+        self.reset_episode_in_place(keep, span);
+        let _ = self.hebb.g_mul_(&keep.reshape([-1, 1, 1]));
+        let _ = self.hebb_written.g_mul_(keep);
+    }
+
     /// A copy sharing the tensors.
     pub fn shallow(&self) -> MemoryState {
         MemoryState {
@@ -175,7 +201,8 @@ impl MemoryQueries {
 pub struct MemoryRead {
     /// `[N, V]` combined readout m_t (the controller's memory input).
     pub combined: Tensor,
-    /// `[N, heads, L]` episodic attention (zeros for empty or unfilled slots).
+    /// `[N, heads, span]` episodic attention over the leading slots that
+    /// any env has filled (`Memory::span`; zeros for an env's unfilled ones).
     pub attention: Tensor,
     /// `[N, heads, 1, S]` the combining attention on each readout token
     /// (episodic, then Hebbian).
@@ -362,13 +389,29 @@ impl Memory {
         }
     }
 
-    /// `[N, L]` 1 for filled slots.
-    fn filled(&self, state: &MemoryState) -> Tensor {
-        let slots = Tensor::arange(self.cfg.capacity, (Kind::Float, state.len.device()));
+    /// `[N, span]` 1 for the filled slots among the first `span`.
+    fn filled_to(&self, state: &MemoryState, span: i64) -> Tensor {
+        let slots = Tensor::arange(span, (Kind::Float, state.len.device()));
         slots
             .unsqueeze(0)
             .lt_tensor(&state.len.unsqueeze(1))
             .to_kind(Kind::Float)
+    }
+
+    /// How many leading slots a step's reads, consolidation and resets
+    /// must cover: on the CPU the longest filled episode of the batch (at
+    /// least 1), read back from `len`; elsewhere the capacity, where that
+    /// read would stall the device every step. Slots past it are empty in
+    /// every env, so work on them is masked out anyway — and that work is
+    /// most of a late-training step: episodes of ~20 steps in a capacity of
+    /// 270 on KeyCorridorS3 (docs/performance.md, 'The memory's span').
+    pub fn span(&self, state: &MemoryState) -> i64 {
+        let cap = self.cfg.capacity;
+        if state.len.device() != tch::Device::Cpu {
+            return cap;
+        }
+        let longest = state.len.max().double_value(&[]);
+        (longest.ceil() as i64).clamp(1, cap)
     }
 
     /// Reads both memories with this step's queries and combines the
@@ -384,21 +427,29 @@ impl Memory {
     ) -> MemoryRead {
         let n = q.epi_key.size()[0];
         let k = self.key_size;
-        let (keys, values) = (&state.epi_keys, &state.epi_values);
-        let filled = self.filled(state).unsqueeze(1); // [N, 1, L]
+        let span = self.span(state);
+        let keys = state.epi_keys.narrow(1, 0, span);
+        let values = state.epi_values.narrow(1, 0, span);
+        let filled = self.filled_to(state, span).unsqueeze(1); // [N, 1, span]
         let scores = q.epi_query.bmm(&keys.transpose(1, 2)) * (1.0 / (k as f64).sqrt());
         let scores = scores.masked_fill(&filled.eq(0.0), -1e9);
         // Unfilled slots get exactly 0; an empty memory gives all zeros.
         let attention = scores.softmax(2, Kind::Float) * &filled;
-        let heads = attention.bmm(values).reshape([n, -1]);
+        let heads = attention.bmm(&values).reshape([n, -1]);
         // Each token already projected to the combining attention's keys and
         // values (aggregate, read-out and projection composed).
         let epi = maps.epi_tokens.forward(&heads).chunk(2, 1);
         let referenced = attention.mean_dim(1, false, Kind::Float).detach();
         if in_place {
-            let _ = state.refs.g_add_(&referenced);
+            let _ = state.refs.narrow(1, 0, span).g_add_(&referenced);
         } else {
-            state.refs = &state.refs + referenced;
+            let cap = self.cfg.capacity;
+            let head = state.refs.narrow(1, 0, span) + referenced;
+            state.refs = if span == cap {
+                head
+            } else {
+                Tensor::cat(&[head, state.refs.narrow(1, span, cap - span)], 1)
+            };
         }
 
         let mut tokens_k = vec![epi[0].shallow_clone()];
@@ -773,17 +824,28 @@ impl Memory {
     /// Reference times r_i = refs_i / (H_e − i) over the episode's own length
     /// H_e, for filled slots; `-inf` elsewhere (bimrl-spec.md D6).
     pub fn reference_times(&self, state: &MemoryState) -> Tensor {
-        let idx = Tensor::arange(self.cfg.capacity, (Kind::Float, state.len.device())).unsqueeze(0);
+        self.reference_times_to(state, self.cfg.capacity)
+    }
+
+    /// `[N, span]`: `reference_times` of the first `span` slots.
+    fn reference_times_to(&self, state: &MemoryState, span: i64) -> Tensor {
+        let idx = Tensor::arange(span, (Kind::Float, state.len.device())).unsqueeze(0);
         let remaining = (state.len.unsqueeze(1) - &idx).clamp_min(1.0);
-        let r = &state.refs / remaining;
-        r.masked_fill(&self.filled(state).eq(0.0), f64::NEG_INFINITY)
+        let r = state.refs.narrow(1, 0, span) / remaining;
+        r.masked_fill(&self.filled_to(state, span).eq(0.0), f64::NEG_INFINITY)
     }
 
     /// `[N, L]` 1 for the slots consolidated at this episode's end: the top
     /// `max(1, ⌊fraction·H_e⌋)` filled slots by reference time.
     pub fn consolidation_mask(&self, state: &MemoryState) -> Tensor {
-        let r = self.reference_times(state);
-        let l = self.cfg.capacity;
+        self.consolidation_mask_to(state, self.cfg.capacity)
+    }
+
+    /// `[N, span]`: `consolidation_mask` of the first `span` slots (every
+    /// filled slot among them when `span` is at least the longest `len`).
+    fn consolidation_mask_to(&self, state: &MemoryState, span: i64) -> Tensor {
+        let r = self.reference_times_to(state, span);
+        let l = span;
         let order = r.argsort(1, true);
         let ranks = Tensor::zeros_like(&r).scatter(
             1,
@@ -797,16 +859,16 @@ impl Memory {
             .floor()
             .clamp_min(1.0)
             * state.len.gt(0.0).to_kind(Kind::Float);
-        ranks.lt_tensor(&quota.unsqueeze(1)).to_kind(Kind::Float) * self.filled(state)
+        ranks.lt_tensor(&quota.unsqueeze(1)).to_kind(Kind::Float) * self.filled_to(state, span)
     }
 
     /// Consolidates the ending episode of envs with `ending [N] = 1` into
     /// their Hebbian matrix: W ← W + η·ΔW, `hebb_steps` times, with
     /// ΔW = A·(w_max − W)ᵀ·C − (B·Wᵀ·R)ᵀ, C = KᵀV, R = KᵀK over the
     /// consolidated slots' z-normalised keys and values (A, B raw: D17).
-    /// Returns the consolidated slots `[N, L]` and the gate `[N]` (1 for
-    /// the envs whose non-empty episode ends), or `None` without a Hebbian
-    /// memory.
+    /// Returns the consolidated slots `[N, span]` (the leading slots any
+    /// env has filled, `span`) and the gate `[N]` (1 for the envs whose
+    /// non-empty episode ends), or `None` without a Hebbian memory.
     pub fn consolidate(
         &self,
         state: &mut MemoryState,
@@ -815,10 +877,19 @@ impl Memory {
         if !self.cfg.hebbian {
             return None;
         }
-        let mask = self.consolidation_mask(state);
-        let chosen = mask.unsqueeze(2); // [N, L, 1]
-        let keys = self.hebbian.key_norm.forward(&state.hebb_keys) * &chosen;
-        let values = self.hebbian.value_norm.forward(&state.hebb_values);
+        // Slots past the span are in no env's episode: unchosen either way.
+        let span = self.span(state);
+        let mask = self.consolidation_mask_to(state, span);
+        let chosen = mask.unsqueeze(2); // [N, span, 1]
+        let keys = self
+            .hebbian
+            .key_norm
+            .forward(&state.hebb_keys.narrow(1, 0, span))
+            * &chosen;
+        let values = self
+            .hebbian
+            .value_norm
+            .forward(&state.hebb_values.narrow(1, 0, span));
         let kt = keys.transpose(1, 2);
         let corr = kt.bmm(&values); // [N, K, V]
         let reg = kt.bmm(&keys); // [N, K, K]
@@ -849,9 +920,14 @@ impl Memory {
         self.episodic.key.forward(&epi_in)
     }
 
-    /// Episodic keys `[N, L, K]` and the filled mask `[N, L]` of a state.
+    /// Episodic keys `[N, span, K]` and the filled mask `[N, span]` of a
+    /// state, over the leading slots any env has filled (`span`).
     pub fn episodic_keys(&self, state: &MemoryState) -> (Tensor, Tensor) {
-        (state.epi_keys.shallow_clone(), self.filled(state))
+        let span = self.span(state);
+        (
+            state.epi_keys.narrow(1, 0, span),
+            self.filled_to(state, span),
+        )
     }
 
     /// Slots per episode.

@@ -689,7 +689,12 @@ impl Model {
                                 0,
                             ));
                         }
-                        ms.reset_episode(&(1.0 - &ending));
+                        let keep = 1.0 - &ending;
+                        if in_place {
+                            ms.reset_episode_in_place(&keep, mem.span(ms));
+                        } else {
+                            ms.reset_episode(&keep);
+                        }
                     }
                     if cx.task_flags[ti] {
                         if record && t > 0 && mem.hebbian_enabled() {
@@ -701,7 +706,11 @@ impl Model {
                                 keep: Some(keep),
                             });
                         }
-                        ms.reset_task(&cx.keep_task.get(t));
+                        if in_place {
+                            ms.reset_task_in_place(&cx.keep_task.get(t), mem.span(ms));
+                        } else {
+                            ms.reset_task(&cx.keep_task.get(t));
+                        }
                     }
                     let r = mem.read(maps, ms, &q[ti], &h3, in_place);
                     if diagnose && mem.hebbian_enabled() {

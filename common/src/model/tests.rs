@@ -330,6 +330,75 @@ fn per_env_resets_touch_only_masked_envs() {
     assert_eq!(after[2], before[2]);
 }
 
+/// Passes without a graph reset and read only the leading slots any env
+/// has filled (`Memory::span`); that is exact because every slot at or past
+/// an env's `len` stays zero, which this checks after a sequence of uneven
+/// episodes, with the in-place resets against the full ones.
+#[test]
+fn work_on_the_memory_span_equals_work_on_the_whole_capacity() {
+    let cfg = ModelConfig::preset("bimrl", 12).expect("bimrl");
+    let mut agent = Agent::new(&cfg, CPU, 7);
+    fit_hebbian_norms(&mut agent);
+    let mem = agent.model.memory.as_ref().expect("memory");
+    // After 10 steps env 0 is 3 steps into its second episode, env 1 10
+    // steps into its first, env 2 one step into a new task: the longest
+    // filled episode is 10 slots of 12.
+    let x = inputs(&agent, 10, 3, &[(7, 0)], &[(0, 0), (0, 1), (0, 2), (9, 2)]);
+    let (_, state) = agent.model.forward(&x, &agent.model.initial_state(3, CPU));
+    let ms = state.memory.as_ref().expect("memory state");
+    assert_eq!(
+        Vec::<f32>::try_from(&ms.len).expect("len"),
+        [3.0, 10.0, 1.0]
+    );
+    let span = mem.span(ms);
+    assert_eq!(span, 10);
+    let tail = |m: &MemoryState| -> f64 {
+        let cap = mem.capacity();
+        [&m.epi_keys, &m.epi_values, &m.hebb_keys, &m.hebb_values]
+            .iter()
+            .map(|t| {
+                t.narrow(1, span, cap - span)
+                    .abs()
+                    .sum(Kind::Double)
+                    .double_value(&[])
+            })
+            .sum::<f64>()
+            + m.refs
+                .narrow(1, span, cap - span)
+                .abs()
+                .sum(Kind::Double)
+                .double_value(&[])
+    };
+    assert_eq!(tail(ms), 0.0, "slots past every env's len hold nothing");
+    for keep in [[0.0f32, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]] {
+        let keep = Tensor::from_slice(&keep);
+        let mut full = ms.deep_copy();
+        full.reset_task(&keep);
+        let mut part = ms.deep_copy();
+        part.reset_task_in_place(&keep, mem.span(&part));
+        let fields = |m: &MemoryState| {
+            vec![
+                m.epi_keys.shallow_clone(),
+                m.epi_values.shallow_clone(),
+                m.hebb_keys.shallow_clone(),
+                m.hebb_values.shallow_clone(),
+                m.refs.shallow_clone(),
+                m.len.shallow_clone(),
+                m.hebb.shallow_clone(),
+                m.hebb_written.shallow_clone(),
+            ]
+        };
+        for (a, b) in fields(&full).iter().zip(fields(&part)) {
+            assert_eq!(max_diff(a, &b), 0.0);
+        }
+        // The state was not shared: the in-place reset left `ms` alone.
+        assert_eq!(
+            Vec::<f32>::try_from(&ms.len).expect("len"),
+            [3.0, 10.0, 1.0]
+        );
+    }
+}
+
 #[test]
 fn hebbian_rule_matches_a_hand_computed_2x2_example() {
     let w = Tensor::from_slice(&[0.0f32, 0.02, 0.01, 0.0]).view([1, 2, 2]);
