@@ -323,23 +323,24 @@ mod tests {
     /// `square` left every update as it was.
     #[test]
     fn the_fused_squared_error_has_squares_bits_and_gradient() {
+        // One set of inputs for both paths: the global seed is shared with
+        // the tests running on other threads, so reseeding per path races.
+        let opts = (Kind::Float, Device::Cpu);
+        let pred_data = Tensor::randn([64, 3, 148], opts);
+        let next = Tensor::randn([64, 3, 148], opts);
+        let weights = Tensor::rand([64, 3], opts);
         let grads = |fused: bool| {
-            let pred =
-                Tensor::randn([64, 3, 148], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-            let next = Tensor::randn([64, 3, 148], (Kind::Float, Device::Cpu));
-            let weights = Tensor::rand([64, 3], (Kind::Float, Device::Cpu));
+            let pred = pred_data.copy().set_requires_grad(true);
             let err = if fused {
                 pred.mse_loss(&next, Reduction::None)
             } else {
                 (&pred - &next).square()
             };
-            let loss = (err.mean_dim(2, false, Kind::Float) * weights).sum(Kind::Float);
+            let loss = (err.mean_dim(2, false, Kind::Float) * &weights).sum(Kind::Float);
             loss.backward();
             (err.detach(), pred.grad())
         };
-        tch::manual_seed(7);
         let (err_a, grad_a) = grads(false);
-        tch::manual_seed(7);
         let (err_b, grad_b) = grads(true);
         assert!(err_a.equal(&err_b), "forward differs");
         assert!(grad_a.equal(&grad_b), "gradient differs");
