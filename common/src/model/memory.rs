@@ -866,19 +866,20 @@ impl Memory {
     /// their Hebbian matrix: W ← W + η·ΔW, `hebb_steps` times, with
     /// ΔW = A·(w_max − W)ᵀ·C − (B·Wᵀ·R)ᵀ, C = KᵀV, R = KᵀK over the
     /// consolidated slots' z-normalised keys and values (A, B raw: D17).
-    /// Returns the consolidated slots `[N, span]` (the leading slots any
-    /// env has filled, `span`) and the gate `[N]` (1 for the envs whose
-    /// non-empty episode ends), or `None` without a Hebbian memory.
+    /// `span` is [`Memory::span`] of `state` (or more): the caller reads it
+    /// back once for the step's consolidation and resets. Returns the
+    /// consolidated slots `[N, span]` and the gate `[N]` (1 for the envs
+    /// whose non-empty episode ends), or `None` without a Hebbian memory.
     pub fn consolidate(
         &self,
         state: &mut MemoryState,
         ending: &Tensor,
+        span: i64,
     ) -> Option<(Tensor, Tensor)> {
         if !self.cfg.hebbian {
             return None;
         }
         // Slots past the span are in no env's episode: unchosen either way.
-        let span = self.span(state);
         let mask = self.consolidation_mask_to(state, span);
         let chosen = mask.unsqueeze(2); // [N, span, 1]
         let keys = self

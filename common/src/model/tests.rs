@@ -599,7 +599,8 @@ fn consolidation_uses_the_raw_meta_parameters_and_normalised_keys_and_values() {
     );
     let ending = Tensor::ones([2], (Kind::Float, CPU));
     let before = state.hebb.shallow_clone();
-    tch::no_grad(|| mem.consolidate(&mut state, &ending));
+    let span = mem.span(&state);
+    tch::no_grad(|| mem.consolidate(&mut state, &ending, span));
     let moved = (&state.hebb - &before).abs().max().double_value(&[]);
     let off = (&state.hebb - &want).abs().max().double_value(&[]);
     assert!(moved > 1e-4, "the update must move W (moved {moved})");
