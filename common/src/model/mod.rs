@@ -669,17 +669,21 @@ impl Model {
             let h3 = flat_controller(&h);
             let read = match (mem, mem_state.as_mut(), q_steps.as_ref(), tokens.as_ref()) {
                 (Some((mem, maps)), Some(ms), Some(q), _) => {
-                    // Read back once per boundary step: resets only shrink
-                    // `len`, so the span before them covers the resets too.
-                    let mut step_span = None;
+                    // One read-back per boundary step serves the consolidation
+                    // and the in-place resets: resets only shrink `len`, so the
+                    // span before them covers them. Where neither runs, the
+                    // capacity stands in unused.
+                    let boundary = cx.epi_flags[ti] || cx.task_flags[ti];
+                    let needs_span =
+                        (cx.epi_flags[ti] && mem.hebbian_enabled()) || (in_place && boundary);
+                    let span = if needs_span {
+                        mem.span(ms)
+                    } else {
+                        mem.capacity()
+                    };
                     if cx.epi_flags[ti] {
                         let ending = cx.epi_end.get(t);
-                        let consolidated = if mem.hebbian_enabled() || in_place {
-                            let span = *step_span.get_or_insert_with(|| mem.span(ms));
-                            mem.consolidate(ms, &ending, span)
-                        } else {
-                            None
-                        };
+                        let consolidated = mem.consolidate(ms, &ending, span);
                         if let (true, Some((chosen, gate))) = (record, &consolidated) {
                             events.push(recorded_consolidation(chosen, gate, &ms.len, t, t_len));
                         }
@@ -699,7 +703,6 @@ impl Model {
                         }
                         let keep = 1.0 - &ending;
                         if in_place {
-                            let span = *step_span.get_or_insert_with(|| mem.span(ms));
                             ms.reset_episode_in_place(&keep, span);
                         } else {
                             ms.reset_episode(&keep);
@@ -716,7 +719,6 @@ impl Model {
                             });
                         }
                         if in_place {
-                            let span = *step_span.get_or_insert_with(|| mem.span(ms));
                             ms.reset_task_in_place(&cx.keep_task.get(t), span);
                         } else {
                             ms.reset_task(&cx.keep_task.get(t));
