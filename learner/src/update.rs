@@ -1608,23 +1608,35 @@ mod tests {
 
     #[test]
     fn value_prediction_targets_are_normalised() {
-        // Every task succeeds at its last step: ×50 returns, as once agents
-        // solve the task. Raw targets make the loss grow with them.
+        // Dense rewards in [0, 100) at every step, so every sampled target is
+        // large whichever times the loss draws (a reward only at the task's
+        // end left the raw loss to the luck of those draws). The tasks are
+        // collected once and shared: collection draws from libtorch's global
+        // generator, which other tests move. Raw targets make the loss grow
+        // with the returns; standardised ones keep it near the horizon count.
+        let cfg = tiny("bimrl", "MiniGrid-MultiRoom-N2-S4-v0");
+        let base = Learner::new(cfg.clone(), Device::Cpu).expect("learner");
+        let mut tasks = collect(&base, 3);
+        let mut draws = SplitMix64::for_seed(11);
+        for t in &mut tasks {
+            for r in &mut t.rewards {
+                *r = 100.0 * ((draws.next_u64() >> 11) as f64 / (1u64 << 53) as f64) as f32;
+            }
+        }
+        let horizons = 1.0 + base.decoders.as_ref().expect("decoders").value_n_step() as f64;
         let loss = |normalize: bool| {
-            let mut cfg = tiny("bimrl", "MiniGrid-MultiRoom-N2-S4-v0");
+            let mut cfg = cfg.clone();
             cfg.value_prediction.normalize_targets = normalize;
             let mut learner = Learner::new(cfg, Device::Cpu).expect("learner");
-            let mut tasks = collect(&learner, 3);
-            for t in &mut tasks {
-                let last = t.rewards.len() - 1;
-                t.rewards[last] = 1.0;
-            }
             learner.update(&tasks)["losses/value_prediction"]
         };
         let (raw, normalised) = (loss(false), loss(true));
-        assert!(normalised < 5.0, "normalised targets: loss {normalised}");
         assert!(
-            raw > 10.0 * normalised,
+            normalised < 4.0 * horizons,
+            "normalised targets: loss {normalised} over {horizons} horizons"
+        );
+        assert!(
+            raw > 100.0 * normalised,
             "raw {raw} vs normalised {normalised}"
         );
     }
