@@ -1613,7 +1613,7 @@ mod tests {
         // end left the raw loss to the luck of those draws). The tasks are
         // collected once and shared: collection draws from libtorch's global
         // generator, which other tests move. Raw targets make the loss grow
-        // with the returns; standardised ones keep it near the horizon count.
+        // with the returns; standardised ones keep it near one per horizon (3).
         let cfg = tiny("bimrl", "MiniGrid-MultiRoom-N2-S4-v0");
         let base = Learner::new(cfg.clone(), Device::Cpu).expect("learner");
         let mut tasks = collect(&base, 3);
@@ -1623,7 +1623,6 @@ mod tests {
                 *r = 100.0 * ((draws.next_u64() >> 11) as f64 / (1u64 << 53) as f64) as f32;
             }
         }
-        let horizons = 1.0 + base.decoders.as_ref().expect("decoders").value_n_step() as f64;
         let loss = |normalize: bool| {
             let mut cfg = cfg.clone();
             cfg.value_prediction.normalize_targets = normalize;
@@ -1631,10 +1630,7 @@ mod tests {
             learner.update(&tasks)["losses/value_prediction"]
         };
         let (raw, normalised) = (loss(false), loss(true));
-        assert!(
-            normalised < 4.0 * horizons,
-            "normalised targets: loss {normalised} over {horizons} horizons"
-        );
+        assert!(normalised < 5.0, "normalised targets: loss {normalised}");
         assert!(
             raw > 100.0 * normalised,
             "raw {raw} vs normalised {normalised}"
