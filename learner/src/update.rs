@@ -1620,7 +1620,7 @@ mod tests {
         let mut draws = SplitMix64::for_seed(11);
         for t in &mut tasks {
             for r in &mut t.rewards {
-                *r = 100.0 * ((draws.next_u64() >> 11) as f64 / (1u64 << 53) as f64) as f32;
+                *r = 100.0 * draws.next_f64() as f32;
             }
         }
         let loss = |normalize: bool| {

@@ -14,6 +14,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use common::wire::RunInfo;
+use minigrid::splitmix::SplitMix64;
 
 use super::{ClientError, LearnerClient, PolicyWatch, TrajectorySender};
 
@@ -29,7 +30,7 @@ pub struct Backoff {
     jitter: f64,
     base: Duration,
     attempt: u32,
-    rng: u64,
+    rng: SplitMix64,
 }
 
 impl Backoff {
@@ -46,7 +47,10 @@ impl Backoff {
             },
             base: initial,
             attempt: 0,
-            rng: seed,
+            // The seed is the stream's state as given (not xored with the
+            // golden ratio as `for_seed` does), so the jitter sequence of a
+            // seed is the one this policy has always drawn.
+            rng: SplitMix64::from_state(seed),
         }
     }
 
@@ -65,7 +69,7 @@ impl Backoff {
         let base = self.base;
         self.base = (base * 2).min(self.max);
         self.attempt = self.attempt.saturating_add(1);
-        base.mul_f64(1.0 + self.jitter * (2.0 * self.uniform() - 1.0))
+        base.mul_f64(1.0 + self.jitter * (2.0 * self.rng.next_f64() - 1.0))
     }
 
     /// Attempts since the last reset.
@@ -77,16 +81,6 @@ impl Backoff {
     pub fn reset(&mut self) {
         self.base = self.initial;
         self.attempt = 0;
-    }
-
-    /// A uniform draw in [0, 1) from SplitMix64 (53 bits).
-    fn uniform(&mut self) -> f64 {
-        self.rng = self.rng.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.rng;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        (z >> 11) as f64 / (1u64 << 53) as f64
     }
 }
 
