@@ -112,9 +112,9 @@ impl Adam {
     /// Clips each module's gradients to norm `max` on its own, a module
     /// being the first component of the parameter name (`encoder`,
     /// `controller`, `policy`, …): each loss trains its own modules, so one
-    /// loss's large gradients must not shrink another's. Returns the largest
-    /// norm before clipping.
-    pub fn clip_grad_norm_per_module(&mut self, max: f64) -> f64 {
+    /// loss's large gradients must not shrink another's. Returns every
+    /// module's norm before clipping.
+    pub fn clip_grad_norm_per_module(&mut self, max: f64) -> ModuleNorms {
         let mut by_module: BTreeMap<&str, Vec<Tensor>> = BTreeMap::new();
         for s in &self.slots {
             let g = s.param.grad();
@@ -123,17 +123,12 @@ impl Adam {
                 by_module.entry(module).or_default().push(g);
             }
         }
-        // A NaN norm must surface (f64::max would drop it).
-        by_module
-            .into_values()
-            .map(|grads| clip_norm(grads, max))
-            .fold(0.0, |a: f64, b: f64| {
-                if a.is_nan() || b.is_nan() {
-                    f64::NAN
-                } else {
-                    a.max(b)
-                }
-            })
+        ModuleNorms(
+            by_module
+                .into_iter()
+                .map(|(module, grads)| (module.to_owned(), clip_norm(grads, max)))
+                .collect(),
+        )
     }
 
     /// One Adam step on every parameter with a gradient.
@@ -194,14 +189,58 @@ impl Adam {
     }
 }
 
+/// Gradient norms by module before clipping, in module-name order: what
+/// the step guard tests, and what names the module whose gradient exploded.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ModuleNorms(pub Vec<(String, f64)>);
+
+impl ModuleNorms {
+    /// The largest norm; NaN when any is (f64::max would drop it).
+    pub fn max(&self) -> f64 {
+        self.0.iter().fold(0.0, |a: f64, (_, b)| {
+            if a.is_nan() || b.is_nan() {
+                f64::NAN
+            } else {
+                a.max(*b)
+            }
+        })
+    }
+
+    /// The modules whose norm is NaN or infinite: a norm overflows f32 (its
+    /// square sum passes 3.4e38) long before any one gradient element does,
+    /// so this names an exploding module where no parameter's gradient
+    /// holds a non-finite value.
+    pub fn non_finite(&self) -> Vec<&str> {
+        self.0
+            .iter()
+            .filter(|(_, n)| !n.is_finite())
+            .map(|(m, _)| m.as_str())
+            .collect()
+    }
+
+    /// The modules whose norm passes `limit`, with their norms.
+    pub fn above(&self, limit: f64) -> Vec<(&str, f64)> {
+        self.0
+            .iter()
+            .filter(|(_, n)| *n > limit)
+            .map(|(m, n)| (m.as_str(), *n))
+            .collect()
+    }
+}
+
 fn clip_norm(grads: Vec<Tensor>, max: f64) -> f64 {
     tch::no_grad(|| {
         if grads.is_empty() {
             return 0.0;
         }
-        let sq: Vec<Tensor> = grads.iter().map(|g| g.square().sum(Kind::Float)).collect();
+        // In f64: squares of f32 gradients overflow past 1.8e19, and a norm
+        // that overflowed would skip a step whose gradients are all finite.
+        let sq: Vec<Tensor> = grads
+            .iter()
+            .map(|g| g.to_kind(Kind::Double).square().sum(Kind::Double))
+            .collect();
         let norm = Tensor::stack(&sq, 0)
-            .sum(Kind::Float)
+            .sum(Kind::Double)
             .sqrt()
             .double_value(&[]);
         if norm.is_finite() && norm > max {
@@ -258,6 +297,56 @@ mod tests {
             (g[0] - 0.6).abs() < 1e-4 && (g[1] - 0.8).abs() < 1e-4,
             "{g:?}"
         );
+    }
+
+    /// Two modules with the given gradients, after `backward`.
+    fn two_modules(a: [f32; 2], b: [f32; 2]) -> (Adam, Tensor, Tensor) {
+        let pa = Tensor::from_slice(&[0.0f32, 0.0]).set_requires_grad(true);
+        let pb = Tensor::from_slice(&[0.0f32, 0.0]).set_requires_grad(true);
+        let opt = Adam::new(
+            vec![
+                ("a.w".into(), pa.shallow_clone(), 0),
+                ("b.w".into(), pb.shallow_clone(), 0),
+            ],
+            0.9,
+            0.999,
+            1e-8,
+        );
+        let loss = (&pa * Tensor::from_slice(&a)).sum(Kind::Float)
+            + (&pb * Tensor::from_slice(&b)).sum(Kind::Float);
+        loss.backward();
+        (opt, pa, pb)
+    }
+
+    #[test]
+    fn a_norm_past_f32_range_is_clipped_and_names_its_module() {
+        // Finite f32 gradients whose squares overflow f32 (1e20² > 3.4e38).
+        let (mut opt, pa, pb) = two_modules([1e20, 1e20], [3.0, 4.0]);
+        let norms = opt.clip_grad_norm_per_module(0.5);
+        let a = norms.0[0].1;
+        assert_eq!(norms.0[0].0, "a");
+        assert!((a / (2f64.sqrt() * 1e20) - 1.0).abs() < 1e-6, "{norms:?}");
+        assert!((norms.0[1].1 - 5.0).abs() < 1e-6, "{norms:?}");
+        assert_eq!(norms.max(), a);
+        assert!(norms.non_finite().is_empty());
+        assert_eq!(norms.above(500.0), vec![("a", a)]);
+        // Both modules clipped on their own to 0.5, a's direction kept.
+        for (p, want) in [(&pa, [0.353_553, 0.353_553]), (&pb, [0.3, 0.4])] {
+            let g = Vec::<f32>::try_from(p.grad()).expect("grad");
+            assert!(
+                g.iter().zip(want).all(|(x, w)| (x - w).abs() < 1e-5),
+                "{g:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_nan_gradient_makes_the_largest_norm_nan() {
+        let (mut opt, _pa, _pb) = two_modules([1.0, 2.0], [f32::NAN, 0.0]);
+        let norms = opt.clip_grad_norm_per_module(0.5);
+        assert!(norms.max().is_nan(), "{norms:?}");
+        assert_eq!(norms.non_finite(), vec!["b"]);
+        assert_eq!(opt.first_nonfinite_grad(), Some("b.w"));
     }
 
     #[test]

@@ -107,6 +107,12 @@ pub enum LearnerError {
     NonFiniteWeights(String),
 }
 
+/// A module's gradient norm this many times `ppo.max_grad_norm` is logged
+/// as a spike. In the authors'-rate study the GRU baselines never passed 5
+/// (10×) and the BRIM variants passed 500 in under 1% of their updates,
+/// until `bimrl-no-memory` N4-S5 seed 2's norms grew to 1e18 and overflowed.
+const SPIKE_FACTOR: f64 = 1e3;
+
 /// Per policy-lag bucket (0, 1, 2, 3, 4 or more versions): clipped steps
 /// and all steps, summed over minibatches.
 const LAG_CLIPPED: [&str; 5] = [
@@ -739,20 +745,31 @@ impl Learner {
         }
         let max = self.cfg.ppo.max_grad_norm;
         // Per module: the encoder's ELBO gradients must not shrink PPO's.
-        let norm = self.opt.clip_grad_norm_per_module(max);
-        let heads_norm = self.opt_heads.clip_grad_norm_per_module(max);
+        let norms = self.opt.clip_grad_norm_per_module(max);
+        let heads = self.opt_heads.clip_grad_norm_per_module(max);
+        let (norm, heads_norm) = (norms.max(), heads.max());
         if !(norm.is_finite() && heads_norm.is_finite()) {
             let param = self
                 .opt
                 .first_nonfinite_grad()
                 .or_else(|| self.opt_heads.first_nonfinite_grad())
-                .unwrap_or("?")
+                .unwrap_or("none (every element finite: the norm overflowed)")
                 .to_owned();
-            tracing::warn!(%param, update = self.updates, "non-finite gradient: optimiser step skipped");
+            let mut modules = norms.non_finite();
+            modules.extend(heads.non_finite());
+            tracing::warn!(%param, ?modules, update = self.updates, "non-finite gradient: optimiser step skipped");
             self.opt.zero_grad();
             self.opt_heads.zero_grad();
             self.skip_step("gradient");
             return stats;
+        }
+        // A clipped step this far above the limit is an exploding gradient
+        // the norm's overflow would otherwise be the first sign of.
+        let limit = SPIKE_FACTOR * max;
+        let mut spikes = norms.above(limit);
+        spikes.extend(heads.above(limit));
+        if !spikes.is_empty() {
+            tracing::warn!(?spikes, update = self.updates, "gradient spike: clipped");
         }
         stats.insert("losses/grad_norm", norm);
         self.opt.step();
