@@ -108,9 +108,9 @@ pub enum LearnerError {
 }
 
 /// A module's gradient norm this many times `ppo.max_grad_norm` is logged
-/// as a spike. In the authors'-rate study the GRU baselines never passed 5
-/// (10×) and the BRIM variants passed 500 in under 1% of their updates,
-/// until `bimrl-no-memory` N4-S5 seed 2's norms grew to 1e18 and overflowed.
+/// as a spike. In the authors'-rate study the GRU baselines' norms never
+/// passed 5.7 and the BRIM variants' passed 500 in under 1% of their updates,
+/// until `bimrl-no-memory` N4-S5 seed 2's grew to 1e18 and overflowed.
 const SPIKE_FACTOR: f64 = 1e3;
 
 /// Per policy-lag bucket (0, 1, 2, 3, 4 or more versions): clipped steps
