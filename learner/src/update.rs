@@ -753,7 +753,7 @@ impl Learner {
                 .opt
                 .first_nonfinite_grad()
                 .or_else(|| self.opt_heads.first_nonfinite_grad())
-                .unwrap_or("none (every element finite: the norm overflowed)")
+                .unwrap_or("none found")
                 .to_owned();
             let mut modules = norms.non_finite();
             modules.extend(heads.non_finite());
