@@ -206,10 +206,9 @@ impl ModuleNorms {
         })
     }
 
-    /// The modules whose norm is NaN or infinite: a norm overflows f32 (its
-    /// square sum passes 3.4e38) long before any one gradient element does,
-    /// so this names an exploding module where no parameter's gradient
-    /// holds a non-finite value.
+    /// The modules whose norm is NaN or infinite. Norms are summed in f64,
+    /// so this happens only where some gradient element is itself NaN or
+    /// infinite: it names the module that holds it.
     pub fn non_finite(&self) -> Vec<&str> {
         self.0
             .iter()
