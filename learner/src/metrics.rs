@@ -22,7 +22,7 @@
 //! | `bimrl_actors_refused_total` | counter | handshakes refused because `--max-actors` actors were registered |
 //! | `bimrl_connections_refused_total` | counter | TCP connections closed on accept because `--max-connections` were open |
 //! | `bimrl_weight_fetches_total` | counter | `GetWeights` calls served |
-//! | `bimrl_updates_skipped_total{reason}` | counter | optimiser steps skipped for a non-finite `loss` or `gradient` |
+//! | `bimrl_updates_skipped_total{reason}` | counter | optimiser steps skipped for a non-finite `loss` or `gradient` (`module gradient`: some modules sat a step out) |
 //! | `bimrl_checkpoint_failures_total` | counter | periodic checkpoints that could not be written (training went on; older checkpoints stay) |
 //! | `bimrl_policy_lag` | histogram | versions between the weights that acted a task and the learner's when it trained on it, per trained task |
 //! | `bimrl_diagnostic{name}` | gauge | the latest update's diagnostics, named as the `metrics.csv` columns (`trainer::STAT_COLUMNS`): `bonus_mean`, `bonus_share`, `hebb_w_max_abs`, `hebb_w_norm`, `hebb_attention`, `hebb_meta_a_norm`, `hebb_meta_b_norm`, `belief_kl_ep1`…`belief_kl_ep4`, `policy_lag_min/mean/max`, `clipfrac_lag0`…`clipfrac_lag4plus`, `behaviour_weight_mean`, `behaviour_weight_truncated`, `lr_policy`, `lr_model`, `lr_hebb`, `updates_skipped`, `share_*` (each loss term's share of the total) |

@@ -75,11 +75,19 @@ impl Adam {
             .map(|s| s.name.as_str())
     }
 
-    /// Test and drill hook: turns the first defined gradient into NaN.
-    pub fn poison_first_grad(&mut self) {
-        if let Some(s) = self.slots.iter().find(|s| s.param.grad().defined()) {
-            let _ = s.param.grad().fill_(f64::NAN);
+    /// Test and drill hook: turns the gradients of the module of the first
+    /// parameter with a gradient (`every`: of all parameters) into NaN;
+    /// returns the poisoned module.
+    pub fn poison_grads(&mut self, every: bool) -> Option<String> {
+        let first = self.slots.iter().find(|s| s.param.grad().defined())?;
+        let module = first.name.split('.').next().unwrap_or("").to_owned();
+        for s in &self.slots {
+            let mut g = s.param.grad();
+            if g.defined() && (every || s.name.split('.').next() == Some(module.as_str())) {
+                let _ = g.fill_(f64::NAN);
+            }
         }
+        Some(module)
     }
 
     /// Steps taken.
@@ -133,6 +141,22 @@ impl Adam {
 
     /// One Adam step on every parameter with a gradient.
     pub fn step(&mut self) {
+        self.step_except(&[]);
+    }
+
+    /// One Adam step on every parameter with a gradient outside the
+    /// modules `skip` (first name components): their gradients are zeroed
+    /// and their weights and moments left as they are. Why: a module whose
+    /// own loss's gradient overflowed has no direction to clip to, and the
+    /// other modules' gradients, from other losses, are still good.
+    pub fn step_except(&mut self, skip: &[&str]) {
+        let skipped = |name: &str| skip.contains(&name.split('.').next().unwrap_or(""));
+        for s in self.slots.iter_mut().filter(|s| skipped(&s.name)) {
+            let mut g = s.param.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
         self.step += 1;
         let (b1, b2) = (self.beta1, self.beta2);
         let bc1 = 1.0 - b1.powi(self.step as i32);
@@ -140,7 +164,7 @@ impl Adam {
         tch::no_grad(|| {
             for s in &mut self.slots {
                 let g = s.param.grad();
-                if !g.defined() {
+                if !g.defined() || skipped(&s.name) {
                     continue;
                 }
                 let lr = self.lrs.get(&s.group).copied().unwrap_or(0.0);
@@ -195,15 +219,14 @@ impl Adam {
 pub struct ModuleNorms(pub Vec<(String, f64)>);
 
 impl ModuleNorms {
-    /// The largest norm; NaN when any is (f64::max would drop it).
-    pub fn max(&self) -> f64 {
-        self.0.iter().fold(0.0, |a: f64, (_, b)| {
-            if a.is_nan() || b.is_nan() {
-                f64::NAN
-            } else {
-                a.max(*b)
-            }
-        })
+    /// The largest finite norm (0 when there is none): the size of the
+    /// step that is taken when non-finite modules sit it out.
+    pub fn finite_max(&self) -> f64 {
+        self.0
+            .iter()
+            .map(|(_, n)| *n)
+            .filter(|n| n.is_finite())
+            .fold(0.0, f64::max)
     }
 
     /// The modules whose norm is NaN or infinite. Norms are summed in f64,
@@ -326,7 +349,7 @@ mod tests {
         assert_eq!(norms.0[0].0, "a");
         assert!((a / (2f64.sqrt() * 1e20) - 1.0).abs() < 1e-6, "{norms:?}");
         assert!((norms.0[1].1 - 5.0).abs() < 1e-6, "{norms:?}");
-        assert_eq!(norms.max(), a);
+        assert_eq!(norms.finite_max(), a);
         assert!(norms.non_finite().is_empty());
         assert_eq!(norms.above(500.0), vec![("a", a)]);
         // Both modules clipped on their own to 0.5, a's direction kept.
@@ -340,12 +363,42 @@ mod tests {
     }
 
     #[test]
-    fn a_nan_gradient_makes_the_largest_norm_nan() {
-        let (mut opt, _pa, _pb) = two_modules([1.0, 2.0], [f32::NAN, 0.0]);
+    fn a_nan_gradient_names_its_module_and_leaves_the_finite_norms() {
+        let (mut opt, _pa, _pb) = two_modules([3.0, 4.0], [f32::NAN, 0.0]);
         let norms = opt.clip_grad_norm_per_module(0.5);
-        assert!(norms.max().is_nan(), "{norms:?}");
+        assert!(norms.0[1].1.is_nan(), "{norms:?}");
+        assert!((norms.finite_max() - 5.0).abs() < 1e-6, "{norms:?}");
         assert_eq!(norms.non_finite(), vec!["b"]);
         assert_eq!(opt.first_nonfinite_grad(), Some("b.w"));
+    }
+
+    #[test]
+    fn a_skipped_module_keeps_its_weights_and_moments_while_the_others_step() {
+        let (mut opt, pa, pb) = two_modules([f32::INFINITY, 1.0], [3.0, 4.0]);
+        opt.set_lr(0, 0.1);
+        let norms = opt.clip_grad_norm_per_module(0.5);
+        assert_eq!(norms.non_finite(), vec!["a"]);
+        opt.step_except(&["a"]);
+        assert_eq!(Vec::<f32>::try_from(&pa).expect("a"), vec![0.0, 0.0]);
+        assert_eq!(
+            Vec::<f32>::try_from(pa.grad()).expect("grad"),
+            vec![0.0, 0.0]
+        );
+        // Adam's first step moves each element by lr against its gradient.
+        let b = Vec::<f32>::try_from(&pb).expect("b");
+        assert!(b.iter().all(|x| (x + 0.1).abs() < 1e-5), "{b:?}");
+        let state: BTreeMap<String, Tensor> = opt.state().into_iter().collect();
+        for m in ["m.a.w", "v.a.w"] {
+            assert_eq!(
+                Vec::<f32>::try_from(&state[m]).expect(m),
+                vec![0.0, 0.0],
+                "{m}"
+            );
+        }
+        assert!(Vec::<f32>::try_from(&state["m.b.w"])
+            .expect("m.b.w")
+            .iter()
+            .all(|x| *x != 0.0));
     }
 
     #[test]

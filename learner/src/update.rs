@@ -68,13 +68,16 @@ pub struct Learner {
     /// Subsampling and shuffling stream.
     pub rng: SplitMix64,
     /// Optimiser steps skipped for a non-finite loss or gradient, by reason
-    /// (`loss`, `gradient`).
+    /// (`loss`, `gradient`; `module gradient`: steps some modules sat out
+    /// while the others stepped).
     pub skipped: BTreeMap<&'static str, u64>,
     /// Optimiser steps skipped in a row (0 after every applied step).
     pub skipped_in_row: u64,
-    /// Test and drill hook: the next optimiser step's first gradient becomes
-    /// NaN (then the flag clears).
-    pub poison_next_grad: bool,
+    /// Test and drill hook: the next optimiser step's gradients become NaN
+    /// in one module or in all (then the hook clears).
+    pub poison_next_grad: GradPoison,
+    /// The module the hook last poisoned.
+    pub poisoned: Option<String>,
     /// Running variance of the discounted task return of c_ext·r_ext, for
     /// `reward.normalize_for_policy` (also in `decoders_vs`).
     return_norm: RunningNorm,
@@ -112,6 +115,18 @@ pub enum LearnerError {
 /// passed 5.7 and the BRIM variants' passed 500 in under 1% of their updates,
 /// until `bimrl-no-memory` N4-S5 seed 2's grew to 1e18 and overflowed.
 const SPIKE_FACTOR: f64 = 1e3;
+
+/// Which gradients `Learner::poison_next_grad` turns into NaN.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub enum GradPoison {
+    /// None.
+    #[default]
+    Off,
+    /// Those of the optimiser's first module with a gradient.
+    OneModule,
+    /// Every gradient.
+    Every,
+}
 
 /// Per policy-lag bucket (0, 1, 2, 3, 4 or more versions): clipped steps
 /// and all steps, summed over minibatches.
@@ -241,7 +256,8 @@ impl Learner {
             rng,
             skipped: BTreeMap::new(),
             skipped_in_row: 0,
-            poison_next_grad: false,
+            poison_next_grad: GradPoison::Off,
+            poisoned: None,
             return_norm,
             profile: None,
             pack_tasks: true,
@@ -740,40 +756,53 @@ impl Learner {
             graphs.backward(&self.agent);
         }
         self.lap("backward");
-        if std::mem::take(&mut self.poison_next_grad) {
-            self.opt.poison_first_grad();
+        match std::mem::take(&mut self.poison_next_grad) {
+            GradPoison::Off => {}
+            GradPoison::OneModule => self.poisoned = self.opt.poison_grads(false),
+            GradPoison::Every => {
+                self.poisoned = self.opt.poison_grads(true);
+                self.opt_heads.poison_grads(true);
+            }
         }
         let max = self.cfg.ppo.max_grad_norm;
         // Per module: the encoder's ELBO gradients must not shrink PPO's.
         let norms = self.opt.clip_grad_norm_per_module(max);
         let heads = self.opt_heads.clip_grad_norm_per_module(max);
-        let (norm, heads_norm) = (norms.max(), heads.max());
-        if !(norm.is_finite() && heads_norm.is_finite()) {
+        let mut bad = norms.non_finite();
+        bad.extend(heads.non_finite());
+        if !bad.is_empty() {
             let param = self
                 .opt
                 .first_nonfinite_grad()
                 .or_else(|| self.opt_heads.first_nonfinite_grad())
                 .unwrap_or("none found")
                 .to_owned();
-            let mut modules = norms.non_finite();
-            modules.extend(heads.non_finite());
-            tracing::warn!(%param, ?modules, update = self.updates, "non-finite gradient: optimiser step skipped");
-            self.opt.zero_grad();
-            self.opt_heads.zero_grad();
-            self.skip_step("gradient");
-            return stats;
+            if bad.len() == norms.0.len() + heads.0.len() {
+                tracing::warn!(%param, modules = ?bad, update = self.updates, "non-finite gradient: optimiser step skipped");
+                self.opt.zero_grad();
+                self.opt_heads.zero_grad();
+                self.skip_step("gradient");
+                return stats;
+            }
+            // Each module's gradient comes from its own losses (the
+            // hand-offs between modules are detached), so one that
+            // overflowed (level 2's BPTT through a whole task can) leaves
+            // the others' sound: only it sits this step out.
+            tracing::warn!(%param, modules = ?bad, update = self.updates, "non-finite gradient: these modules skip this optimiser step, the others step");
+            *self.skipped.entry("module gradient").or_insert(0) += 1;
         }
         // A clipped step this far above the limit is an exploding gradient
         // the norm's overflow would otherwise be the first sign of.
         let limit = SPIKE_FACTOR * max;
         let mut spikes = norms.above(limit);
         spikes.extend(heads.above(limit));
+        spikes.retain(|(_, n)| n.is_finite());
         if !spikes.is_empty() {
             tracing::warn!(?spikes, update = self.updates, "gradient spike: clipped");
         }
-        stats.insert("losses/grad_norm", norm);
-        self.opt.step();
-        self.opt_heads.step();
+        stats.insert("losses/grad_norm", norms.finite_max());
+        self.opt.step_except(&bad);
+        self.opt_heads.step_except(&bad);
         self.skipped_in_row = 0;
         self.lap("clip, optimiser step");
         stats
@@ -1476,25 +1505,26 @@ mod tests {
         assert!((learner.opt.lr(GROUP_MODEL) / learner.cfg.optim.lr_model - lr / lr0).abs() < 1e-9);
     }
 
+    fn trainable(l: &Learner) -> Vec<(String, Tensor)> {
+        let mut v: Vec<(String, Tensor)> = l
+            .agent
+            .vs
+            .variables()
+            .into_iter()
+            .filter(|(_, t)| t.requires_grad())
+            .map(|(n, t)| (n, t.detach().copy()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
     #[test]
-    fn a_nan_gradient_is_skipped_and_counted_and_leaves_the_weights_alone() {
+    fn nan_gradients_everywhere_skip_the_step_and_count_and_leave_the_weights_alone() {
         let mut learner =
             Learner::new(tiny("bimrl", "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
         let tasks = collect(&learner, 3);
-        let trainable = |l: &Learner| -> Vec<(String, Tensor)> {
-            let mut v: Vec<(String, Tensor)> = l
-                .agent
-                .vs
-                .variables()
-                .into_iter()
-                .filter(|(_, t)| t.requires_grad())
-                .map(|(n, t)| (n, t.detach().copy()))
-                .collect();
-            v.sort_by(|a, b| a.0.cmp(&b.0));
-            v
-        };
         let before = trainable(&learner);
-        learner.poison_next_grad = true;
+        learner.poison_next_grad = GradPoison::Every;
         let stats = learner.update(&tasks);
         assert_eq!(learner.skipped.get("gradient").copied(), Some(1));
         assert_eq!(learner.skipped_total(), 1);
@@ -1514,6 +1544,42 @@ mod tests {
             err.contains("non-finite") && err.contains("max_consecutive_skips"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_nan_gradient_in_one_module_skips_that_module_and_the_others_step() {
+        let mut learner =
+            Learner::new(tiny("bimrl", "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
+        let tasks = collect(&learner, 3);
+        let before = trainable(&learner);
+        learner.poison_next_grad = GradPoison::OneModule;
+        learner.update(&tasks);
+        let module = learner.poisoned.clone().expect("a module was poisoned");
+        assert_eq!(learner.skipped.get("module gradient").copied(), Some(1));
+        assert_eq!(learner.skipped.get("gradient"), None);
+        assert_eq!(learner.skipped_in_row, 0, "the step was taken");
+        let (mut kept, mut moved) = (0, 0);
+        for ((name, a), (_, b)) in before.iter().zip(trainable(&learner)) {
+            assert!(
+                b.isfinite().all().int64_value(&[]) == 1,
+                "{name} is not finite"
+            );
+            if name.split('.').next() == Some(module.as_str()) {
+                assert!(a.equal(&b), "{name} of the skipped module changed");
+                kept += 1;
+            } else if !a.equal(&b) {
+                moved += 1;
+            }
+        }
+        assert!(kept > 0 && moved > 0, "kept {kept}, moved {moved}");
+        // The skipped module steps again on the next clean update.
+        let mid = trainable(&learner);
+        learner.update(&collect(&learner, 3));
+        let changed = mid
+            .iter()
+            .zip(trainable(&learner))
+            .any(|((name, a), (_, b))| name.starts_with(&format!("{module}.")) && !a.equal(&b));
+        assert!(changed, "{module} stayed frozen");
     }
 
     #[test]
