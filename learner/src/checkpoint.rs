@@ -36,7 +36,7 @@ use minigrid::splitmix::SplitMix64;
 use prost::Message as _;
 use tch::{nn, Tensor};
 
-use crate::update::Learner;
+use crate::update::{Learner, SKIP_REASONS};
 
 /// Bumped whenever the checkpoint layout changes incompatibly.
 pub const CHECKPOINT_FORMAT_VERSION: u32 = 1;
@@ -94,6 +94,11 @@ pub struct CheckpointMeta {
     pub tasks: Option<u64>,
     /// State of the learner's SplitMix64 stream.
     pub rng_state: u64,
+    /// Optimiser steps skipped so far, by reason (`Learner::skipped`; absent
+    /// in checkpoints written before it was saved, and when none was: those
+    /// resume counting from 0).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub skipped: BTreeMap<String, u64>,
     /// CRC-32 of every other file of the checkpoint, by file name (absent in
     /// checkpoints written before checksums existed: those load unverified).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
@@ -247,6 +252,11 @@ pub fn save(
         frames: learner.frames,
         tasks: Some(learner.tasks),
         rng_state: learner.rng.state(),
+        skipped: learner
+            .skipped
+            .iter()
+            .map(|(reason, n)| ((*reason).to_owned(), *n))
+            .collect(),
         checksums,
     };
     let json = serde_json::to_string_pretty(&meta).expect("meta serialises");
@@ -479,6 +489,17 @@ pub fn load(dir: &Path, learner: &mut Learner) -> Result<CheckpointMeta, Checkpo
         .tasks
         .unwrap_or(meta.updates * learner.cfg.sampler.tasks_per_update as u64);
     learner.rng = SplitMix64::from_state(meta.rng_state);
+    learner.skipped.clear();
+    for (reason, n) in &meta.skipped {
+        match SKIP_REASONS.iter().find(|known| *known == reason) {
+            Some(known) => {
+                learner.skipped.insert(known, *n);
+            }
+            None => {
+                tracing::warn!(%reason, count = n, "checkpoint counts skipped steps for an unknown reason; not restored")
+            }
+        }
+    }
     // Learning rates follow the restored update count, not update 0.
     learner.apply_schedules();
     Ok(meta)

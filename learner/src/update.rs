@@ -116,6 +116,12 @@ pub enum LearnerError {
 /// until `bimrl-no-memory` N4-S5 seed 2's grew to 1e18 and overflowed.
 const SPIKE_FACTOR: f64 = 1e3;
 
+/// Every reason `Learner::skipped` counts under.
+pub const SKIP_REASONS: [&str; 3] = ["loss", "gradient", MODULE_SKIP];
+
+/// Steps some modules sat out while the others stepped.
+const MODULE_SKIP: &str = "module gradient";
+
 /// Which gradients `Learner::poison_next_grad` turns into NaN.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub enum GradPoison {
@@ -789,7 +795,7 @@ impl Learner {
             // overflowed (level 2's BPTT through a whole task can) leaves
             // the others' sound: only it sits this step out.
             tracing::warn!(%param, modules = ?bad, update = self.updates, "non-finite gradient: these modules skip this optimiser step, the others step");
-            *self.skipped.entry("module gradient").or_insert(0) += 1;
+            *self.skipped.entry(MODULE_SKIP).or_insert(0) += 1;
         }
         // A clipped step this far above the limit is an exploding gradient
         // the norm's overflow would otherwise be the first sign of.

@@ -69,7 +69,9 @@ fn trained(cfg: &TrainConfig) -> Learner {
 fn save_then_load_restores_weights_optimisers_counters_and_buffer() {
     for variant in ["bimrl", "varibad-bebold"] {
         let cfg = config(variant);
-        let learner = trained(&cfg);
+        let mut learner = trained(&cfg);
+        learner.skipped.insert("gradient", 2);
+        learner.skipped.insert("module gradient", 5);
         let dir = std::env::temp_dir().join(format!("bimrl-ckpt-{variant}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let path = save(&learner, "run-1", &dir, 3).expect("saves");
@@ -84,6 +86,8 @@ fn save_then_load_restores_weights_optimisers_counters_and_buffer() {
         assert_eq!(fresh.tasks, 2);
         assert!(fresh.frames > 0);
         assert_eq!(fresh.rng.state(), learner.rng.state());
+        assert_eq!(fresh.skipped, learner.skipped);
+        assert_eq!(fresh.skipped_total(), 7);
         assert_eq!(vs_values(&fresh.agent.vs), vs_values(&learner.agent.vs));
         assert_eq!(
             vs_values(&fresh.decoders_vs),
@@ -124,11 +128,14 @@ fn save_then_load_restores_weights_optimisers_counters_and_buffer() {
         let text = std::fs::read_to_string(&meta_path).expect("meta");
         let mut json: serde_json::Value = serde_json::from_str(&text).expect("json");
         json.as_object_mut().expect("object").remove("tasks");
+        json.as_object_mut().expect("object").remove("skipped");
         std::fs::write(&meta_path, json.to_string()).expect("write meta");
         let mut old = Learner::new(cfg.clone(), Device::Cpu).expect("learner");
         old.tasks = 99;
+        old.skipped.insert("loss", 1);
         let meta = load(&path, &mut old).expect("an old checkpoint loads");
         assert_eq!((meta.tasks, old.tasks), (None, 2));
+        assert_eq!(old.skipped_total(), 0, "an old checkpoint counts from 0");
         let mut other = cfg.clone();
         other.ppo.epochs += 1;
         other.ppo.clip = 0.2;
