@@ -1524,14 +1524,21 @@ mod tests {
         v
     }
 
-    #[test]
-    fn nan_gradients_everywhere_skip_the_step_and_count_and_leave_the_weights_alone() {
+    /// A tiny BIMRL learner after one update whose gradients `poison`
+    /// turned NaN, with its trainable weights from before the update.
+    fn poisoned_update(poison: GradPoison) -> (Learner, Vec<(String, Tensor)>, UpdateStats) {
         let mut learner =
             Learner::new(tiny("bimrl", "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
         let tasks = collect(&learner, 3);
         let before = trainable(&learner);
-        learner.poison_next_grad = GradPoison::Every;
+        learner.poison_next_grad = poison;
         let stats = learner.update(&tasks);
+        (learner, before, stats)
+    }
+
+    #[test]
+    fn nan_gradients_everywhere_skip_the_step_and_count_and_leave_the_weights_alone() {
+        let (mut learner, before, stats) = poisoned_update(GradPoison::Every);
         assert_eq!(learner.skipped.get("gradient").copied(), Some(1));
         assert_eq!(learner.skipped_total(), 1);
         assert_eq!(stats.get("guard/skipped_total").copied(), Some(1.0));
@@ -1554,12 +1561,7 @@ mod tests {
 
     #[test]
     fn a_nan_gradient_in_one_module_skips_that_module_and_the_others_step() {
-        let mut learner =
-            Learner::new(tiny("bimrl", "MiniGrid-Empty-5x5-v0"), Device::Cpu).expect("learner");
-        let tasks = collect(&learner, 3);
-        let before = trainable(&learner);
-        learner.poison_next_grad = GradPoison::OneModule;
-        learner.update(&tasks);
+        let (mut learner, before, _) = poisoned_update(GradPoison::OneModule);
         let module = learner.poisoned.clone().expect("a module was poisoned");
         assert_eq!(learner.skipped.get("module gradient").copied(), Some(1));
         assert_eq!(learner.skipped.get("gradient"), None);
