@@ -807,8 +807,9 @@ impl Learner {
             tracing::warn!(?spikes, update = self.updates, "gradient spike: clipped");
         }
         stats.insert("losses/grad_norm", norms.finite_max());
-        self.opt.step_except(&bad);
-        self.opt_heads.step_except(&bad);
+        // Each optimiser by its own modules' names: the two may share one.
+        self.opt.step_except(&norms.non_finite());
+        self.opt_heads.step_except(&heads.non_finite());
         self.skipped_in_row = 0;
         self.lap("clip, optimiser step");
         stats
