@@ -80,10 +80,10 @@ impl Adam {
     /// returns the poisoned module.
     pub fn poison_grads(&mut self, every: bool) -> Option<String> {
         let first = self.slots.iter().find(|s| s.param.grad().defined())?;
-        let module = first.name.split('.').next().unwrap_or("").to_owned();
+        let module = module_of(&first.name).to_owned();
         for s in &self.slots {
             let mut g = s.param.grad();
-            if g.defined() && (every || s.name.split('.').next() == Some(module.as_str())) {
+            if g.defined() && (every || module_of(&s.name) == module) {
                 let _ = g.fill_(f64::NAN);
             }
         }
@@ -127,8 +127,7 @@ impl Adam {
         for s in &self.slots {
             let g = s.param.grad();
             if g.defined() {
-                let module = s.name.split('.').next().unwrap_or("");
-                by_module.entry(module).or_default().push(g);
+                by_module.entry(module_of(&s.name)).or_default().push(g);
             }
         }
         ModuleNorms(
@@ -150,7 +149,7 @@ impl Adam {
     /// own loss's gradient overflowed has no direction to clip to, and the
     /// other modules' gradients, from other losses, are still good.
     pub fn step_except(&mut self, skip: &[&str]) {
-        let skipped = |name: &str| skip.contains(&name.split('.').next().unwrap_or(""));
+        let skipped = |name: &str| skip.contains(&module_of(name));
         for s in self.slots.iter_mut().filter(|s| skipped(&s.name)) {
             let mut g = s.param.grad();
             if g.defined() {
@@ -211,6 +210,13 @@ impl Adam {
             Ok(())
         })
     }
+}
+
+/// The module a parameter belongs to: the first component of its name
+/// (`encoder`, `controller`, `policy`, …), the unit of per-module clipping
+/// and skipping.
+pub fn module_of(name: &str) -> &str {
+    name.split('.').next().unwrap_or("")
 }
 
 /// Gradient norms by module before clipping, in module-name order: what

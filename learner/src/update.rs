@@ -774,8 +774,8 @@ impl Learner {
         // Per module: the encoder's ELBO gradients must not shrink PPO's.
         let norms = self.opt.clip_grad_norm_per_module(max);
         let heads = self.opt_heads.clip_grad_norm_per_module(max);
-        let mut bad = norms.non_finite();
-        bad.extend(heads.non_finite());
+        let (bad_model, bad_heads) = (norms.non_finite(), heads.non_finite());
+        let bad: Vec<&str> = bad_model.iter().chain(&bad_heads).copied().collect();
         if !bad.is_empty() {
             let param = self
                 .opt
@@ -808,8 +808,8 @@ impl Learner {
         }
         stats.insert("losses/grad_norm", norms.finite_max());
         // Each optimiser by its own modules' names: the two may share one.
-        self.opt.step_except(&norms.non_finite());
-        self.opt_heads.step_except(&heads.non_finite());
+        self.opt.step_except(&bad_model);
+        self.opt_heads.step_except(&bad_heads);
         self.skipped_in_row = 0;
         self.lap("clip, optimiser step");
         stats
@@ -1093,6 +1093,7 @@ fn episode_ids(batch: &TaskBatch, device: Device) -> Tensor {
 mod tests {
     use super::*;
     use crate::losses::regularizers::retrieval_loss;
+    use crate::optim::module_of;
     use common::model::action_log_probs;
     use common::sampler::{Sampler, SeedStream};
     use minigrid::lookup;
@@ -1573,7 +1574,7 @@ mod tests {
                 b.isfinite().all().int64_value(&[]) == 1,
                 "{name} is not finite"
             );
-            if name.split('.').next() == Some(module.as_str()) {
+            if module_of(name) == module {
                 assert!(a.equal(&b), "{name} of the skipped module changed");
                 kept += 1;
             } else if !a.equal(&b) {
@@ -1587,7 +1588,7 @@ mod tests {
         let changed = mid
             .iter()
             .zip(trainable(&learner))
-            .any(|((name, a), (_, b))| name.starts_with(&format!("{module}.")) && !a.equal(&b));
+            .any(|((name, a), (_, b))| module_of(name) == module && !a.equal(&b));
         assert!(changed, "{module} stayed frozen");
     }
 
