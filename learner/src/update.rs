@@ -116,8 +116,15 @@ pub enum LearnerError {
 /// until `bimrl-no-memory` N4-S5 seed 2's grew to 1e18 and overflowed.
 const SPIKE_FACTOR: f64 = 1e3;
 
-/// Every reason `Learner::skipped` counts under.
-pub const SKIP_REASONS: [&str; 3] = ["loss", "gradient", MODULE_SKIP];
+/// Every reason `Learner::skipped` counts under (a checkpoint restores
+/// only these).
+pub const SKIP_REASONS: [&str; 3] = [LOSS_SKIP, GRADIENT_SKIP, MODULE_SKIP];
+
+/// Steps skipped for a non-finite loss.
+const LOSS_SKIP: &str = "loss";
+
+/// Steps skipped because every module's gradient was non-finite.
+const GRADIENT_SKIP: &str = "gradient";
 
 /// Steps some modules sat out while the others stepped.
 const MODULE_SKIP: &str = "module gradient";
@@ -751,7 +758,7 @@ impl Learner {
             tracing::warn!(terms = ?bad, update = self.updates, "non-finite loss: optimiser step skipped");
             self.opt.zero_grad();
             self.opt_heads.zero_grad();
-            self.skip_step("loss");
+            self.skip_step(LOSS_SKIP);
             return stats;
         }
         match elbo.and_then(|e| e.encoder_grad) {
@@ -787,7 +794,7 @@ impl Learner {
                 tracing::warn!(%param, modules = ?bad, update = self.updates, "non-finite gradient: optimiser step skipped");
                 self.opt.zero_grad();
                 self.opt_heads.zero_grad();
-                self.skip_step("gradient");
+                self.skip_step(GRADIENT_SKIP);
                 return stats;
             }
             // Each module's gradient comes from its own losses (the
