@@ -60,6 +60,9 @@ pub struct Series<'a> {
     pub points: Vec<(f64, f64)>,
     /// A shaded band (x, low, high) around the line (empty: none).
     pub band: Vec<(f64, f64, f64)>,
+    /// A thin continuation after `points` (empty: none): a seed mean
+    /// over fewer seeds, past where every seed has data.
+    pub tail: Vec<(f64, f64)>,
 }
 
 /// Distinct line colours for up to 10 series (then they repeat).
@@ -193,6 +196,13 @@ pub fn line_chart(chart: &Chart, series: &[Series], out: &Path) -> Result<()> {
         if let [only] = pts.as_slice() {
             c.line(*only, *only, s.rgb, 7.0);
         }
+        let tail: Vec<(f64, f64)> = pts
+            .last()
+            .into_iter()
+            .copied()
+            .chain(s.tail.iter().map(|&(x, y)| (px(x), py(y))))
+            .collect();
+        c.polyline(&tail, s.rgb, 1.2);
         let lx = x1 + 24.0;
         let ly = y0 + 14.0 + k as f64 * 26.0;
         c.line((lx, ly - 5.0), (lx + 26.0, ly - 5.0), s.rgb, 3.5);
@@ -228,12 +238,14 @@ pub fn learning_curve(curve: &[CurvePoint], cfg: &TrainConfig, out: &Path) -> Re
             rgb: [70, 110, 200],
             points: pick(0),
             band: Vec::new(),
+            tail: Vec::new(),
         },
         Series {
             name: &last_name,
             rgb: [220, 60, 40],
             points: pick(n - 1),
             band: Vec::new(),
+            tail: Vec::new(),
         },
     ];
     let title = format!(
@@ -273,12 +285,22 @@ mod tests {
     #[test]
     fn a_chart_draws_lines_bands_and_its_legend_outside_the_data() {
         let out = std::env::temp_dir().join(format!("bimrl-chart-{}.png", std::process::id()));
-        let series = [Series {
-            name: "bimrl (n=2)",
-            rgb: PALETTE[0],
-            points: vec![(0.0, 0.0), (2.5e6, 0.5), (5e6, 0.9)],
-            band: vec![(0.0, 0.0, 0.1), (2.5e6, 0.3, 0.7), (5e6, 0.8, 1.0)],
-        }];
+        let series = [
+            Series {
+                name: "bimrl (n=2)",
+                rgb: PALETTE[0],
+                points: vec![(0.0, 0.0), (2.5e6, 0.5), (5e6, 0.9)],
+                band: vec![(0.0, 0.0, 0.1), (2.5e6, 0.3, 0.7), (5e6, 0.8, 1.0)],
+                tail: Vec::new(),
+            },
+            Series {
+                name: "rl2 (n=2)",
+                rgb: PALETTE[1],
+                points: vec![(0.0, 0.2), (1e6, 0.2)],
+                band: Vec::new(),
+                tail: vec![(5e6, 0.2)],
+            },
+        ];
         let chart = Chart {
             title: "MultiRoom-N4-S5-v1: episode-4 return",
             x_label: "frames",
@@ -307,6 +329,17 @@ mod tests {
         assert!(line[0] > 150 && line[1] < 120, "{line:?}");
         let band = at(mx as usize, (my - 40.0) as usize);
         assert!(band[0] > 240 && band[1] < 240 && band[1] > 180, "{band:?}");
+        // The second series runs at y = 0.2 on a whole pixel row: 2.5 px wide
+        // up to 1M frames, then its tail goes on to 5M, 1.2 px wide, so the
+        // rows 1.5 px off the line are tinted before 1M and white after.
+        let y = ((H as f64 - BOTTOM) - 0.2 * (H as f64 - BOTTOM - TOP)) as usize;
+        let x_at = |f: f64| (LEFT + f / 5e6 * (W as f64 - RIGHT - LEFT)) as usize;
+        let blue = |p: [u8; 3]| p[2] > 180 && p[0] < 180;
+        for x in [x_at(0.5e6), x_at(3.3e6), x_at(4.5e6)] {
+            assert!(blue(at(x, y)), "line at {x}: {:?}", at(x, y));
+        }
+        assert!(at(x_at(0.5e6), y - 2)[0] < 250, "the line is thick");
+        assert_eq!(at(x_at(3.3e6), y - 2), [255; 3], "the tail is thin");
         // Legend: red ink right of the plot area.
         let legend_red = (W - RIGHT as usize + 20..W - RIGHT as usize + 55)
             .any(|x| (60..90).any(|y| at(x, y)[0] > 150 && at(x, y)[1] < 120));

@@ -240,36 +240,61 @@ fn wall_clock_cell(runs: &[RunData]) -> String {
     }
 }
 
-/// The mean-over-seeds curve with its band, on a grid up to each seed's
-/// own progress (only x every seed has reached).
-/// A mean curve's points and its band `(x, low, high)`.
-type Band = (Vec<(f64, f64)>, Vec<(f64, f64, f64)>);
+/// A method's seed-mean curve: the line and its 95% band up to where every
+/// seed has data, then a tail over the seeds that went further.
+#[derive(Debug, Default)]
+struct MeanCurve {
+    line: Vec<(f64, f64)>,
+    /// `(x, low, high)`.
+    band: Vec<(f64, f64, f64)>,
+    /// Past the shortest seed's last evaluation: at each x, the mean over
+    /// the seeds whose curve reaches x, so a finished seed is not hidden
+    /// while another catches up (drawn thin: fewer seeds, no band).
+    tail: Vec<(f64, f64)>,
+}
 
-fn mean_curve(runs: &[&RunData], k: usize) -> Band {
-    let runs: Vec<&RunData> = runs
+/// Points per curve over the longest seed's frames.
+const CURVE_POINTS: usize = 60;
+
+fn mean_curve(runs: &[&RunData], k: usize) -> MeanCurve {
+    let ends: Vec<(f64, &RunData)> = runs
         .iter()
-        .copied()
-        .filter(|r| !r.curve.is_empty())
+        .filter_map(|r| r.curve.last().map(|e| (e.frames as f64, *r)))
         .collect();
-    let reached = runs
-        .iter()
-        .map(|r| r.curve.last().map_or(0.0, |e| e.frames as f64))
-        .fold(f64::INFINITY, f64::min);
+    let reached = ends.iter().map(|e| e.0).fold(f64::INFINITY, f64::min);
+    let furthest = ends.iter().map(|e| e.0).fold(0.0, f64::max);
     if !reached.is_finite() || reached <= 0.0 {
-        return (Vec::new(), Vec::new());
+        return MeanCurve::default();
     }
-    let mut line = Vec::new();
-    let mut band = Vec::new();
-    for i in 0..=60 {
-        let x = reached * i as f64 / 60.0;
-        let ys: Vec<f64> = runs.iter().filter_map(|r| at(&r.curve, k, x)).collect();
+    let mut curve = MeanCurve::default();
+    for i in 0..=CURVE_POINTS {
+        let x = reached * i as f64 / CURVE_POINTS as f64;
+        let ys: Vec<f64> = ends.iter().filter_map(|e| at(&e.1.curve, k, x)).collect();
         let (m, h) = mean_ci(&ys);
-        line.push((x, m));
+        curve.line.push((x, m));
         if h.is_finite() {
-            band.push((x, m - h, m + h));
+            curve.band.push((x, m - h, m + h));
         }
     }
-    (line, band)
+    // The same spacing as the line's where it is the longer part, and at
+    // least one point per seed end, so the tail steps where a seed stops.
+    let step = furthest / CURVE_POINTS as f64;
+    let mut xs: Vec<f64> = (1..)
+        .map(|i| reached + step * f64::from(i))
+        .take_while(|&x| x < furthest)
+        .chain(ends.iter().map(|e| e.0).filter(|&x| x > reached))
+        .collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    for x in xs {
+        let ys: Vec<f64> = ends
+            .iter()
+            .filter(|e| e.0 >= x)
+            .filter_map(|e| at(&e.1.curve, k, x))
+            .collect();
+        curve.tail.push((x, mean_ci(&ys).0));
+    }
+    curve
 }
 
 /// Writes the figures into `figures` (default: the study's out dir) and
@@ -303,7 +328,10 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
          at or above that level (mean over the seeds that reached it, and how many did); \
          \"wall-clock to 0.5 / 0.9\" is the run's wall clock at that evaluation (`wall_s` of \
          `metrics.csv`: training and periodic evaluations, summed over resumes), which depends on the host \
-         and on what else ran beside the run, so compare it only between runs that ran alike.\n",
+         and on what else ran beside the run, so compare it only between runs that ran alike. \
+         In the curves, a method's line and band are the mean over all its seeds up to its \
+         shortest seed's last evaluation; where its seeds have run further, a thin line goes on \
+         as the mean of those that have (one seed's curve where only one has).\n",
         spec_path.display(),
         rel(&out)
     );
@@ -388,12 +416,13 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
             let mut series = Vec::new();
             for (i, v) in set.iter().enumerate() {
                 let runs: Vec<&RunData> = variants[*v].iter().collect();
-                let (points, band) = mean_curve(&runs, 3);
+                let curve = mean_curve(&runs, 3);
                 series.push(Series {
                     name: &names[i],
                     rgb: colour(v),
-                    points,
-                    band,
+                    points: curve.line,
+                    band: curve.band,
+                    tail: curve.tail,
                 });
             }
             let budget = set
@@ -434,6 +463,7 @@ pub fn write_report(spec_path: &Path, figures: Option<&Path>, page: &Path) -> Re
                     rgb: colour(v),
                     points,
                     band: Vec::new(),
+                    tail: Vec::new(),
                 })
             })
             .collect();
@@ -823,6 +853,47 @@ mod tests {
         ] {
             assert!(text.contains(part), "{part:?} in {text}");
         }
+    }
+
+    #[test]
+    fn the_seed_mean_stops_at_the_shortest_seed_and_a_thin_tail_follows_the_longer_ones() {
+        const M: u64 = 1_000_000;
+        let short = data(0, 1, 0.0, 0.0, vec![row(M, 0.2, 0.0), row(2 * M, 0.4, 0.0)]);
+        let long = data(
+            0,
+            2,
+            0.0,
+            0.0,
+            vec![row(M, 0.4, 0.0), row(3 * M, 0.8, 0.0), row(5 * M, 0.9, 0.0)],
+        );
+        let curve = mean_curve(&[&short, &long], 3);
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        let &(x_end, y_end) = curve.line.last().expect("line");
+        // At 2M: seed 1 at 0.4, seed 2 halfway from 0.4 to 0.8.
+        assert!(close(x_end, 2e6) && close(y_end, 0.5), "{x_end} {y_end}");
+        assert_eq!(curve.band.len(), curve.line.len(), "two seeds: a band");
+        assert!(curve.line.iter().all(|p| p.0 <= 2e6 + 1e-6));
+        let &(x_last, y_last) = curve.tail.last().expect("tail");
+        assert!(
+            close(x_last, 5e6) && close(y_last, 0.9),
+            "{x_last} {y_last}"
+        );
+        assert!(curve.tail.iter().all(|p| p.0 > 2e6));
+        let at_4m = curve
+            .tail
+            .iter()
+            .find(|p| (p.0 - 4e6).abs() < 1.0)
+            .expect("4M");
+        assert!((at_4m.1 - 0.85).abs() < 1e-6, "seed 2 alone: {at_4m:?}");
+        assert!(
+            curve.tail.len() >= 30,
+            "the line's spacing: {}",
+            curve.tail.len()
+        );
+        // Seeds of one length: no tail.
+        let curve = mean_curve(&[&short, &short], 3);
+        assert!(curve.tail.is_empty() && close(curve.line.last().expect("line").0, 2e6));
+        assert!(mean_curve(&[], 3).line.is_empty());
     }
 
     #[test]
