@@ -558,6 +558,17 @@ impl TrajectorySender {
         self.credits.available_permits()
     }
 
+    /// Waits until a credit is held, without taking it: the acting loop
+    /// plays a round only once the learner has room for its tasks, so
+    /// that they are not played early and left to age in the actor.
+    /// `Closed` once the stream ended.
+    pub async fn credit_ready(&self) -> Result<(), ClientError> {
+        match self.credits.acquire().await {
+            Ok(_permit) => Ok(()),
+            Err(_) => Err(self.closed()),
+        }
+    }
+
     /// The learner's policy version in its latest ack.
     pub fn learner_version(&self) -> PolicyVersion {
         self.state.learner_version.load(Ordering::Relaxed)

@@ -21,6 +21,12 @@
 //! sends (a round trip per credit) overlap the next round instead of
 //! delaying it; a round's tasks reach the learner one round later.
 //!
+//! That overlap is taken only while credits are to spare (more than the
+//! unsent round needs). Short of credits the learner is the bottleneck, and
+//! a round played ahead would only age: then the loop sends, waits for a
+//! credit, swaps in the newest weights and plays, so a slow learner trains
+//! one actor's tasks about one version after the weights that played them.
+//!
 //! On a disconnect the session's sampler and unsent tasks are dropped (the
 //! learner never sees a task spanning two sessions), the client backs off
 //! and handshakes again with a new incarnation.
@@ -197,6 +203,38 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         if *stop.borrow() {
             return Ok(());
         }
+        // Play ahead only with credit to spare. When the credits in hand do
+        // not cover the unsent round, the learner is the slow side: a round
+        // played now would wait here for credits, then in the learner's
+        // queue, and be trained on versions after the weights that played
+        // it. So send first, wait for room, take the newest weights, and
+        // play then: one actor's tasks are then about one version old
+        // however slow the learner (the thirty-seventh session measured 1-4,
+        // mean 3.2, when rounds were always played ahead).
+        if trajectories.credits() <= unsent.len() {
+            if send_all(
+                &mut trajectories,
+                std::mem::take(&mut unsent),
+                ctx,
+                &mut stop,
+            )
+            .await?
+            {
+                return Ok(());
+            }
+            tokio::select! {
+                ready = trajectories.credit_ready() => ready?,
+                _ = stop.wait_for(|s| *s) => return Ok(()),
+            }
+            newest_weights(
+                &mut client,
+                &policy,
+                &trajectories,
+                &mut agent,
+                &mut version,
+            )
+            .await?;
+        }
         // The next round plays on a blocking thread while this task streams
         // the previous round's tasks, so sending (and waiting for credits)
         // costs the round nothing.
@@ -237,14 +275,14 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         }
         unsent = tasks;
         // Between rounds no task is in flight: the only place weights change.
-        let latest = policy.latest_version();
-        if latest != version {
-            let (got, blob) = client.fetch_weights(0).await?;
-            agent
-                .load_weights_blob(&blob)
-                .map_err(|e| incompatible(format!("weights version {got} do not load: {e}")))?;
-            version = got;
-        }
+        newest_weights(
+            &mut client,
+            &policy,
+            &trajectories,
+            &mut agent,
+            &mut version,
+        )
+        .await?;
         if policy.is_closed() {
             return Err(ClientError::Closed {
                 stream: "policy watch",
@@ -264,6 +302,30 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
             last_log = Instant::now();
         }
     }
+}
+
+/// Swaps in the learner's newest weights when it announced a version other
+/// than `version`, on the policy watch or in its latest ack (a credit can
+/// arrive before the notice of the version published just before it).
+async fn newest_weights(
+    client: &mut client::LearnerClient,
+    policy: &client::PolicyWatch,
+    trajectories: &TrajectorySender,
+    agent: &mut Agent,
+    version: &mut u64,
+) -> Result<(), ClientError> {
+    let announced = policy.latest_version().max(trajectories.learner_version());
+    if announced == *version {
+        return Ok(());
+    }
+    let (got, blob) = client.fetch_weights(0).await?;
+    agent
+        .load_weights_blob(&blob)
+        .map_err(|e| ClientError::Incompatible {
+            why: format!("weights version {got} do not load: {e}"),
+        })?;
+    *version = got;
+    Ok(())
 }
 
 /// Streams `tasks` in order, each after a credit; `Ok(true)` when a stop

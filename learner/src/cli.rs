@@ -97,9 +97,9 @@ pub struct Args {
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
     pub keep_checkpoints: u64,
     /// Trajectory queue slots shared by all actors as credits (0 =
-    /// tasks_per_update + 16). More slots let more actors send without
-    /// waiting, but queued tasks age by about slots / tasks_per_update
-    /// versions before they are trained on.
+    /// tasks_per_update, one update's worth). More slots let more actors
+    /// send without waiting, but queued tasks age by about slots /
+    /// tasks_per_update versions before they are trained on.
     #[arg(long, default_value_t = 0)]
     pub queue_capacity: usize,
     /// Queue slots one actor may hold as credits, i.e. tasks it may have in

@@ -69,7 +69,7 @@ pub struct DistributedOptions {
     /// Accept and drop trajectories without training (actor benchmarks).
     pub discard: bool,
     /// Trajectory queue slots (the credit pool of all actors); 0 picks
-    /// `tasks_per_update + 16`.
+    /// `tasks_per_update`, one update's worth.
     pub queue_capacity: usize,
     /// Credits (queue slots) one actor stream may hold.
     pub actor_credits: u32,
@@ -109,6 +109,21 @@ impl SectionTimes {
         ] {
             metrics.set_time_share(name, secs / wall);
         }
+    }
+}
+
+/// Trajectory queue slots: `requested`, or when 0 one update's worth. A
+/// queued task is trained about slots / `tasks_per_update` versions after
+/// the weights that played it, so slots past one update buy a slow learner
+/// nothing but stale tasks: at the authors' rate (8 optimiser steps a
+/// version) `tasks_per_update + 16`, two updates' worth, had one actor's
+/// tasks trained 1-4 versions late and the run falling behind the
+/// in-process seeds (docs/results-authors-rate.md, the thirty-seventh
+/// session). With an actor-bound learner the queue is near empty anyway.
+pub fn queue_capacity(requested: usize, tasks_per_update: usize) -> usize {
+    match requested {
+        0 => tasks_per_update.max(1),
+        n => n,
     }
 }
 
@@ -196,11 +211,7 @@ pub fn run_distributed(
         .with_context(|| format!("creating run dir {}", run_dir.display()))?;
     write_atomic(&run_dir.join("config.toml"), &cfg.to_toml())?;
     let model_cfg = cfg.model_config()?;
-    let capacity = if opts.queue_capacity == 0 {
-        cfg.sampler.tasks_per_update + 16
-    } else {
-        opts.queue_capacity
-    };
+    let capacity = queue_capacity(opts.queue_capacity, cfg.sampler.tasks_per_update);
     let metrics = Arc::new(Metrics::new());
     let (stop_tx, stop_rx) = watch::channel(false);
     let stop_tx = Arc::new(stop_tx);
@@ -619,5 +630,17 @@ impl Trainer {
             );
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::queue_capacity;
+
+    #[test]
+    fn the_default_queue_holds_one_update() {
+        assert_eq!(queue_capacity(0, 16), 16);
+        assert_eq!(queue_capacity(0, 0), 1);
+        assert_eq!(queue_capacity(40, 16), 40);
     }
 }

@@ -14,7 +14,11 @@
 //! Backpressure: each credit given to an actor is backed by a reserved slot
 //! of the trainer's queue (a tokio `OwnedPermit`), so the queue's capacity
 //! is the credit pool. When the trainer is slow, no slot frees up, no credit
-//! is granted, and actors wait; nothing buffers without bound.
+//! is granted, and actors wait; nothing buffers without bound. A stream asks
+//! for `initial_credits` slots, or for its fair share of the pool when more
+//! streams are open than the pool gives that many each: with a pool of one
+//! update's worth, a stream that holds credits and sends nothing must not
+//! end up holding every slot while another actor waits.
 //!
 //! Auth: with a token configured, every `rl.v1.ActorLearner` RPC needs
 //! `authorization: Bearer <token>`. `grpc.health.v1` stays unauthenticated on
@@ -25,6 +29,7 @@ use std::collections::HashMap;
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -600,6 +605,8 @@ struct Shared {
     registry: Arc<ActorRegistry>,
     /// Flips to `true` (or its sender drops) when the server shuts down.
     stop: watch::Receiver<bool>,
+    /// Trajectory streams open now (each an [`OpenStream`]).
+    open_streams: AtomicUsize,
 }
 
 /// What the service makes of one trajectory message.
@@ -648,7 +655,16 @@ impl Shared {
             metrics,
             registry,
             stop,
+            open_streams: AtomicUsize::new(0),
         }
+    }
+
+    /// Slots one stream may hold as credits now: `initial_credits`, at most
+    /// an equal share of the queue among the open streams (at least 1).
+    fn credit_target(&self) -> usize {
+        let streams = self.open_streams.load(Ordering::Relaxed).max(1);
+        let share = (self.trajectories.max_capacity() / streams).max(1);
+        (self.cfg.initial_credits as usize).min(share)
     }
 
     fn current_version(&self) -> PolicyVersion {
@@ -748,6 +764,25 @@ struct TrajectoryStream {
     binding: Option<Binding>,
     /// One reserved queue slot per credit the actor holds.
     slots: Vec<mpsc::OwnedPermit<Submitted>>,
+    /// Counts the stream in `Shared::open_streams` while it lives.
+    _open: OpenStream,
+}
+
+/// One open trajectory stream in `Shared::open_streams`, from creation to
+/// drop.
+struct OpenStream(Arc<Shared>);
+
+impl OpenStream {
+    fn new(shared: Arc<Shared>) -> OpenStream {
+        shared.open_streams.fetch_add(1, Ordering::Relaxed);
+        OpenStream(shared)
+    }
+}
+
+impl Drop for OpenStream {
+    fn drop(&mut self) {
+        self.0.open_streams.fetch_sub(1, Ordering::Relaxed);
+    }
 }
 
 impl TrajectoryStream {
@@ -823,9 +858,8 @@ impl TrajectoryStream {
     ) {
         let mut stop = self.shared.stop.clone();
         let mut pending: Option<PendingPermit> = None;
-        let target = self.shared.cfg.initial_credits as usize;
         let end = loop {
-            if pending.is_none() && self.slots.len() < target {
+            if pending.is_none() && self.slots.len() < self.shared.credit_target() {
                 pending = Some(Box::pin(self.shared.trajectories.clone().reserve_owned()));
             }
             tokio::select! {
@@ -923,6 +957,7 @@ impl ActorLearner for LearnerService {
             shared: self.shared.clone(),
             binding: None,
             slots: Vec::new(),
+            _open: OpenStream::new(self.shared.clone()),
         };
         // A task of its own, so that credits are granted and a vanished
         // actor is noticed even while nothing arrives.

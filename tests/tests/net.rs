@@ -1,7 +1,8 @@
 //! The actor's client against the learner's service, in-process on
 //! 127.0.0.1:0: what a real actor sees (typed handshake, credits that stall
-//! it, outcomes, policy notices, verified weights, TLS, reconnects). Every
-//! wait is bounded by a timeout.
+//! it, outcomes, policy notices, verified weights, TLS, reconnects), and the
+//! real acting loop paced by a slow trainer's credits. Every wait is bounded
+//! by a timeout.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -387,5 +388,135 @@ async fn reflection_describes_the_service_to_token_holders_only() {
         .await
         .expect_err("no token");
     assert_eq!(status.code(), tonic::Code::Unauthenticated);
+    learner.stop().await;
+}
+
+/// A slow trainer (each "update" outlasts a round of acting) and one real
+/// acting loop (`actor::run`) on a queue of one round: every task reaches
+/// the trainer at most one version after the weights that played it. An
+/// actor that always plays its next round while the last one waits for
+/// credits hands it tasks two versions old from the third update on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_trainer_gets_tasks_played_by_the_weights_it_just_replaced() {
+    const ROUND: usize = 3;
+    const UPDATE: Duration = Duration::from_millis(1500);
+    let model = ModelConfig::bimrl(100);
+    let agent = common::model::Agent::new(&model, tch::Device::Cpu, 3);
+    let blob = learner::distributed::export_weights(&agent).expect("weights");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("binds");
+    let addr = listener.local_addr().expect("addr").to_string();
+    let (policy, policy_rx) = watch::channel(Arc::new(PolicySnapshot::new(1, blob.clone())));
+    let (traj_tx, mut trajectories) = mpsc::channel::<Submitted>(ROUND);
+    let (stop, stop_rx) = oneshot::channel::<()>();
+    let cfg = ServiceConfig {
+        latent_dim: model.encoder.latent as u32,
+        actor_num_envs: ROUND as u32,
+        model_config: model,
+        ..config()
+    };
+    let server = tokio::spawn(serve(
+        listener,
+        cfg,
+        Channels {
+            policy: policy_rx,
+            trajectories: traj_tx,
+        },
+        Arc::new(Metrics::new()),
+        None,
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
+    let args = <actor::Args as clap::Parser>::parse_from([
+        "actor",
+        "--learner-addr",
+        &format!("http://{addr}"),
+        "--auth-token",
+        TOKEN,
+        "--num-envs",
+        &ROUND.to_string(),
+        "--seed",
+        "5",
+    ]);
+    let (actor_stop, actor_stop_rx) = oneshot::channel::<()>();
+    let acting = std::thread::spawn(move || {
+        actor::run(args, async {
+            let _ = actor_stop_rx.await;
+        })
+    });
+
+    // What the real trainer does, with the update replaced by a wait:
+    // collect a round, "update", publish the next version.
+    let mut lags = Vec::new();
+    for current in 1..=6u64 {
+        for _ in 0..ROUND {
+            let task = tokio::time::timeout(Duration::from_secs(60), trajectories.recv())
+                .await
+                .expect("a task in time")
+                .expect("the queue is open");
+            lags.push(current - task.trajectory.policy_version);
+        }
+        tokio::time::sleep(UPDATE).await;
+        policy
+            .send(Arc::new(PolicySnapshot::new(current + 1, blob.clone())))
+            .expect("published");
+    }
+    let _ = actor_stop.send(());
+    let _ = stop.send(());
+    tokio::task::spawn_blocking(move || acting.join())
+        .await
+        .expect("joins")
+        .expect("the actor did not panic")
+        .expect("the actor stopped cleanly");
+    tokio::time::timeout(LIMIT, server)
+        .await
+        .expect("stops in time")
+        .expect("no panic")
+        .expect("clean stop");
+    assert!(
+        lags.iter().all(|&lag| lag <= 1),
+        "tasks trained more than one version after the weights that played them: {lags:?}"
+    );
+}
+
+/// Two streams on a queue of 4: one sends a task whenever it holds a
+/// credit, the other holds its credits and sends nothing. The idle one keeps
+/// at most its share (2), so the busy one goes on getting credits; asking
+/// each for `initial_credits` (16) let the idle stream gather every slot the
+/// busy one freed, until it held all 4 and the busy one waited for ever.
+#[tokio::test]
+async fn an_idle_stream_holds_no_more_than_its_share_of_the_queue() {
+    let mut learner = start(4, None).await;
+    let mut busy_client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
+        .await
+        .expect("connects");
+    busy_client.handshake("busy", 1).await.expect("handshake");
+    let mut busy = busy_client
+        .open_trajectories("busy", 1)
+        .await
+        .expect("stream opens");
+    let mut idle_client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
+        .await
+        .expect("connects");
+    idle_client.handshake("idle", 1).await.expect("handshake");
+    let idle = idle_client
+        .open_trajectories("idle", 1)
+        .await
+        .expect("stream opens");
+    for _ in 0..24 {
+        tokio::time::timeout(LIMIT, busy.send(sample(20, 1)))
+            .await
+            .expect("the busy stream gets a credit in time")
+            .expect("sent");
+        learner.trajectories.recv().await.expect("drains one");
+    }
+    tokio::time::sleep(QUIET).await;
+    assert!(
+        idle.credits() <= 2,
+        "the idle stream holds {} of the 4 slots",
+        idle.credits()
+    );
     learner.stop().await;
 }
