@@ -207,8 +207,8 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         // not cover the unsent round, the learner is the slow side: a round
         // played now would wait here for credits, then in the learner's
         // queue, and be trained on versions after the weights that played
-        // it. So send first, wait for room, take the newest weights, and
-        // play then: one actor's tasks are then about one version old
+        // it. So send first, wait for room, and play then (with the newest
+        // weights, taken below): one actor's tasks are then about one version old
         // however slow the learner (the thirty-seventh session measured 1-4,
         // mean 3.2, when rounds were always played ahead).
         if trajectories.credits() <= unsent.len() {
@@ -226,15 +226,16 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
                 ready = trajectories.credit_ready() => ready?,
                 _ = stop.wait_for(|s| *s) => return Ok(()),
             }
-            newest_weights(
-                &mut client,
-                &policy,
-                &trajectories,
-                &mut agent,
-                &mut version,
-            )
-            .await?;
         }
+        // Between rounds no task is in flight: the only place weights change.
+        newest_weights(
+            &mut client,
+            &policy,
+            &trajectories,
+            &mut agent,
+            &mut version,
+        )
+        .await?;
         // The next round plays on a blocking thread while this task streams
         // the previous round's tasks, so sending (and waiting for credits)
         // costs the round nothing.
@@ -274,15 +275,6 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
             return Ok(());
         }
         unsent = tasks;
-        // Between rounds no task is in flight: the only place weights change.
-        newest_weights(
-            &mut client,
-            &policy,
-            &trajectories,
-            &mut agent,
-            &mut version,
-        )
-        .await?;
         if policy.is_closed() {
             return Err(ClientError::Closed {
                 stream: "policy watch",
