@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use actor::client::{
     run_with_reconnect, Backoff, ClientError, LearnerClient, OutcomeKind, SessionConfig,
+    TrajectorySender,
 };
 use common::model::ModelConfig;
 use common::rollout::TaskTrajectory;
@@ -109,6 +110,20 @@ async fn start(capacity: usize, tls: Option<TlsIdentity>) -> Learner {
 }
 
 impl Learner {
+    /// A handshaken client for `actor_id` (incarnation 1) and its open
+    /// trajectory stream (the client is returned too: it must outlive it).
+    async fn stream(&self, actor_id: &str) -> (LearnerClient, TrajectorySender) {
+        let mut client = LearnerClient::connect(&self.addr, Some(TOKEN), None)
+            .await
+            .expect("connects");
+        client.handshake(actor_id, 1).await.expect("handshake");
+        let sender = client
+            .open_trajectories(actor_id, 1)
+            .await
+            .expect("stream opens");
+        (client, sender)
+    }
+
     async fn stop(self) {
         let _ = self.stop.send(());
         tokio::time::timeout(LIMIT, self.server)
@@ -194,14 +209,7 @@ async fn an_actor_handshakes_streams_tasks_and_pulls_new_weights() {
 #[tokio::test]
 async fn a_third_send_waits_until_the_trainer_drains_one() {
     let mut learner = start(2, None).await;
-    let mut client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
-        .await
-        .expect("connects");
-    client.handshake("actor-b", 1).await.expect("handshake");
-    let mut sender = client
-        .open_trajectories("actor-b", 1)
-        .await
-        .expect("stream opens");
+    let (_client, mut sender) = learner.stream("actor-b").await;
     for _ in 0..2 {
         tokio::time::timeout(LIMIT, sender.send(sample(20, 1)))
             .await
@@ -489,22 +497,8 @@ async fn a_slow_trainer_gets_tasks_played_by_the_weights_it_just_replaced() {
 #[tokio::test]
 async fn an_idle_stream_holds_no_more_than_its_share_of_the_queue() {
     let mut learner = start(4, None).await;
-    let mut busy_client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
-        .await
-        .expect("connects");
-    busy_client.handshake("busy", 1).await.expect("handshake");
-    let mut busy = busy_client
-        .open_trajectories("busy", 1)
-        .await
-        .expect("stream opens");
-    let mut idle_client = LearnerClient::connect(&learner.addr, Some(TOKEN), None)
-        .await
-        .expect("connects");
-    idle_client.handshake("idle", 1).await.expect("handshake");
-    let idle = idle_client
-        .open_trajectories("idle", 1)
-        .await
-        .expect("stream opens");
+    let (_busy_client, mut busy) = learner.stream("busy").await;
+    let (_idle_client, idle) = learner.stream("idle").await;
     for _ in 0..24 {
         tokio::time::timeout(LIMIT, busy.send(sample(20, 1)))
             .await
