@@ -4,6 +4,7 @@
 //! # Layout
 //! - [`client`]: the gRPC client (handshake, credit-respecting sender,
 //!   policy watch, weight download) and reconnecting sessions.
+//! - [`pacing`]: how many tasks a round plays.
 //! - [`run`]: the acting loop below.
 //!
 //! # The acting loop
@@ -26,6 +27,9 @@
 //! a round played ahead would only age: then the loop sends, waits for a
 //! credit, swaps in the newest weights and plays, so a slow learner trains
 //! one actor's tasks about one version after the weights that played them.
+//! And then a round plays only the credits in hand
+//! ([`pacing::RoundSizer`]): an actor with a share of the queue plays its
+//! share, not a full round that would wait for the others'.
 //!
 //! On a disconnect the session's sampler and unsent tasks are dropped (the
 //! learner never sees a task spanning two sessions), the client backs off
@@ -44,6 +48,7 @@
 //! 2^48), i.e. 16 M tasks per actor.
 
 pub mod client;
+pub mod pacing;
 
 use std::future::Future;
 use std::path::PathBuf;
@@ -199,6 +204,7 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
     let mut stop = ctx.stop.clone();
     let mut last_log = Instant::now();
     let mut unsent: Vec<TaskTrajectory> = Vec::new();
+    let mut sizer = pacing::RoundSizer::new(num_envs);
     loop {
         if *stop.borrow() {
             return Ok(());
@@ -212,6 +218,7 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         // however slow the learner (the thirty-seventh session measured 1-4,
         // mean 3.2, when rounds were always played ahead).
         if trajectories.credits() <= unsent.len() {
+            let waited_from = Instant::now();
             if send_all(
                 &mut trajectories,
                 std::mem::take(&mut unsent),
@@ -226,6 +233,7 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
                 ready = trajectories.credit_ready() => ready?,
                 _ = stop.wait_for(|s| *s) => return Ok(()),
             }
+            sizer.sent_then_waited(waited_from.elapsed());
         }
         // Between rounds no task is in flight: the only place weights change.
         newest_weights(
@@ -236,20 +244,25 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
             &mut version,
         )
         .await?;
+        // A slow learner gets no more tasks than the credits in hand
+        // (`pacing`): with several actors on one queue, a full round would
+        // wait here for the others' shares.
+        let round_tasks = sizer.next(trajectories.credits(), unsent.len());
         // The next round plays on a blocking thread while this task streams
         // the previous round's tasks, so sending (and waiting for credits)
         // costs the round nothing.
         let cancel = ctx.cancel.clone();
         let round = tokio::task::spawn_blocking(move || {
-            let mut tasks = Vec::with_capacity(num_envs);
+            let started = Instant::now();
+            let mut tasks = Vec::with_capacity(round_tasks);
             let played = sampler.run_round_until(
                 &agent.model,
                 version,
-                num_envs,
+                round_tasks,
                 |t| tasks.push(t),
                 &cancel,
             );
-            (sampler, agent, tasks, played)
+            (sampler, agent, tasks, played, started.elapsed())
         });
         let sent = send_all(
             &mut trajectories,
@@ -260,10 +273,11 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
         .await;
         // Even after a failed send the round is awaited (≤ one round), so
         // the seed stream's position stays exact across reconnects.
-        let (played_sampler, played_agent, tasks, played) = match round.await {
+        let (played_sampler, played_agent, tasks, played, took) = match round.await {
             Ok(played) => played,
             Err(e) => std::panic::resume_unwind(e.into_panic()),
         };
+        sizer.played(took);
         sampler = played_sampler;
         agent = played_agent;
         if let Err(err) = played {
@@ -289,6 +303,7 @@ async fn play(session: Session, ctx: &Shared) -> Result<(), ClientError> {
                 accepted = counts.accepted,
                 stale = counts.stale,
                 rejected = counts.rejected,
+                round_tasks,
                 "acting"
             );
             last_log = Instant::now();

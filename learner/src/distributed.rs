@@ -303,13 +303,22 @@ pub fn run_distributed(
         max_actors: opts.max_actors,
         max_connections: opts.max_connections,
     };
+    let (max_policy_lag, actor_credits) = (opts.max_policy_lag, opts.actor_credits);
     let run_dir = run_dir.to_owned();
     let served = runtime.block_on(async move {
         let listener = TcpListener::from_std(listeners.grpc).context("serving the gRPC socket")?;
         let addr = listener.local_addr().context("bound address")?;
         write_atomic(&run_dir.join(ADDR_FILE), &format!("{addr}\n"))?;
         common::outln!("listening on {addr}");
-        tracing::info!(%addr, "learner service listening");
+        // The pacing goes into the run's log: a run dir's config.toml holds
+        // the training config only, and these decide how stale its tasks are.
+        tracing::info!(
+            %addr,
+            max_policy_lag,
+            queue_capacity = capacity,
+            actor_credits,
+            "learner service listening"
+        );
         if let Some(listener) = listeners.metrics {
             let listener = TcpListener::from_std(listener).context("serving the metrics socket")?;
             let addr = listener.local_addr().context("bound metrics address")?;

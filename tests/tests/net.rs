@@ -5,7 +5,7 @@
 //! by a timeout.
 
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use actor::client::{
     run_with_reconnect, Backoff, ClientError, LearnerClient, OutcomeKind, SessionConfig,
@@ -399,16 +399,23 @@ async fn reflection_describes_the_service_to_token_holders_only() {
     learner.stop().await;
 }
 
-/// A slow trainer (each "update" outlasts a round of acting) and one real
-/// acting loop (`actor::run`) on a queue of one round: every task reaches
-/// the trainer at most one version after the weights that played it. An
-/// actor that always plays its next round while the last one waits for
-/// credits hands it tasks two versions old from the third update on.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_slow_trainer_gets_tasks_played_by_the_weights_it_just_replaced() {
-    const ROUND: usize = 3;
-    const UPDATE: Duration = Duration::from_millis(1500);
-    let model = ModelConfig::bimrl(100);
+/// A real learner service and real acting loops (`actor::run`, `actors`
+/// of them, `num_envs` tasks a round) on a queue of `queue` slots, and a
+/// trainer that does what the real one does with the update replaced by a
+/// wait: take `queue` tasks, "update" for `update`, publish the next
+/// version. The update must outlast a round by far (else the weights move
+/// while a round plays, whatever the pacing), so it lasts at least four
+/// times what the first update's tasks took to come. Returns each trained task's
+/// lag (versions between its weights and the trainer's).
+async fn lags_under_a_slow_trainer(
+    actors: usize,
+    num_envs: usize,
+    queue: usize,
+    update: Duration,
+) -> Vec<u64> {
+    // RL²'s few ops a step keep rounds short beside other tests; the
+    // pacing does not depend on the model.
+    let model = ModelConfig::preset("rl2", 100).expect("preset");
     let agent = common::model::Agent::new(&model, tch::Device::Cpu, 3);
     let blob = learner::distributed::export_weights(&agent).expect("weights");
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
@@ -416,11 +423,11 @@ async fn a_slow_trainer_gets_tasks_played_by_the_weights_it_just_replaced() {
         .expect("binds");
     let addr = listener.local_addr().expect("addr").to_string();
     let (policy, policy_rx) = watch::channel(Arc::new(PolicySnapshot::new(1, blob.clone())));
-    let (traj_tx, mut trajectories) = mpsc::channel::<Submitted>(ROUND);
+    let (traj_tx, mut trajectories) = mpsc::channel::<Submitted>(queue);
     let (stop, stop_rx) = oneshot::channel::<()>();
     let cfg = ServiceConfig {
         latent_dim: model.encoder.latent as u32,
-        actor_num_envs: ROUND as u32,
+        actor_num_envs: num_envs as u32,
         model_config: model,
         ..config()
     };
@@ -437,55 +444,95 @@ async fn a_slow_trainer_gets_tasks_played_by_the_weights_it_just_replaced() {
             let _ = stop_rx.await;
         },
     ));
-    let args = <actor::Args as clap::Parser>::parse_from([
-        "actor",
-        "--learner-addr",
-        &format!("http://{addr}"),
-        "--auth-token",
-        TOKEN,
-        "--num-envs",
-        &ROUND.to_string(),
-        "--seed",
-        "5",
-    ]);
-    let (actor_stop, actor_stop_rx) = oneshot::channel::<()>();
-    let acting = std::thread::spawn(move || {
-        actor::run(args, async {
-            let _ = actor_stop_rx.await;
-        })
-    });
-
-    // What the real trainer does, with the update replaced by a wait:
-    // collect a round, "update", publish the next version.
+    let mut acting = Vec::new();
+    for k in 0..actors {
+        let args = <actor::Args as clap::Parser>::parse_from([
+            "actor".to_owned(),
+            "--learner-addr".to_owned(),
+            format!("http://{addr}"),
+            "--auth-token".to_owned(),
+            TOKEN.to_owned(),
+            "--num-envs".to_owned(),
+            num_envs.to_string(),
+            "--seed".to_owned(),
+            (5 + k).to_string(),
+            "--actor-id".to_owned(),
+            format!("slow-trainer-{k}"),
+        ]);
+        let (actor_stop, actor_stop_rx) = oneshot::channel::<()>();
+        let thread = std::thread::spawn(move || {
+            actor::run(args, async {
+                let _ = actor_stop_rx.await;
+            })
+        });
+        acting.push((actor_stop, thread));
+    }
     let mut lags = Vec::new();
+    let mut update = update;
+    let started = Instant::now();
     for current in 1..=6u64 {
-        for _ in 0..ROUND {
+        for _ in 0..queue {
             let task = tokio::time::timeout(Duration::from_secs(60), trajectories.recv())
                 .await
                 .expect("a task in time")
                 .expect("the queue is open");
             lags.push(current - task.trajectory.policy_version);
         }
-        tokio::time::sleep(UPDATE).await;
+        if current == 1 {
+            // The first tasks took connecting and a whole round: on a busy
+            // machine the update stretches to stay well past a round.
+            update = update.max(4 * started.elapsed());
+        }
+        tokio::time::sleep(update).await;
         policy
             .send(Arc::new(PolicySnapshot::new(current + 1, blob.clone())))
             .expect("published");
     }
-    let _ = actor_stop.send(());
+    for (actor_stop, thread) in acting {
+        let _ = actor_stop.send(());
+        tokio::task::spawn_blocking(move || thread.join())
+            .await
+            .expect("joins")
+            .expect("the actor did not panic")
+            .expect("the actor stopped cleanly");
+    }
     let _ = stop.send(());
-    tokio::task::spawn_blocking(move || acting.join())
-        .await
-        .expect("joins")
-        .expect("the actor did not panic")
-        .expect("the actor stopped cleanly");
     tokio::time::timeout(LIMIT, server)
         .await
         .expect("stops in time")
         .expect("no panic")
         .expect("clean stop");
+    lags
+}
+
+/// One actor, a trainer whose updates outlast a round, a queue of one
+/// round: every task reaches the trainer at most one version after the
+/// weights that played it. An actor that always plays its next round while
+/// the last one waits for credits hands it tasks two versions old from the
+/// third update on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_trainer_gets_tasks_played_by_the_weights_it_just_replaced() {
+    let lags = lags_under_a_slow_trainer(1, 3, 3, Duration::from_millis(1500)).await;
     assert!(
         lags.iter().all(|&lag| lag <= 1),
         "tasks trained more than one version after the weights that played them: {lags:?}"
+    );
+}
+
+/// Two actors of 4-task rounds sharing a queue of 4: each holds 2 credits,
+/// and once the actors have measured that the trainer is the slow side (its
+/// first three updates take the full rounds played before that), every task
+/// reaches it at most one version after the weights that played it, because
+/// each actor plays its share. Full rounds left half of each waiting in the
+/// actor for the next update's credits: tasks two versions old at every
+/// other update.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn actors_sharing_a_slow_trainers_queue_play_no_more_than_it_takes() {
+    let lags = lags_under_a_slow_trainer(2, 4, 4, Duration::from_secs(3)).await;
+    assert!(
+        lags[3 * 4..].iter().all(|&lag| lag <= 1),
+        "from the fourth update on, tasks trained more than one version after the \
+         weights that played them: {lags:?}"
     );
 }
 
