@@ -67,6 +67,13 @@ mod tests {
     use super::RoundSizer;
     use std::time::Duration;
 
+    /// A sizer that has played one round of a second.
+    fn after_a_round() -> RoundSizer {
+        let mut s = RoundSizer::new(16);
+        s.played(Duration::from_secs(1));
+        s
+    }
+
     #[test]
     fn full_rounds_until_a_round_and_a_wait_were_measured() {
         let mut s = RoundSizer::new(16);
@@ -78,8 +85,7 @@ mod tests {
 
     #[test]
     fn a_slow_learner_shrinks_rounds_to_the_credits_in_hand() {
-        let mut s = RoundSizer::new(16);
-        s.played(Duration::from_secs(1));
+        let mut s = after_a_round();
         s.sent_then_waited(Duration::from_secs(8));
         assert_eq!(s.next(4, 0), 4);
         assert_eq!(s.next(6, 2), 4);
@@ -93,8 +99,7 @@ mod tests {
 
     #[test]
     fn a_learner_that_keeps_up_gets_full_rounds() {
-        let mut s = RoundSizer::new(16);
-        s.played(Duration::from_secs(1));
+        let mut s = after_a_round();
         // Sixteen sends on two credits, each waiting a round trip.
         s.sent_then_waited(Duration::from_millis(40));
         assert_eq!(s.next(2, 0), 16);
